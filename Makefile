@@ -1,0 +1,31 @@
+# The two README commands: `make demo` and `make test`. Both create .venv when needed.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench venv clean train
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/inspector sim missions/ppa1.toml
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m bench.run --out bench/results.json
+
+# Optional: training needs the `train` extra (CPU torch 2.13.0).
+train-env: $(STAMP)
+	$(PY) -m pip install --quiet torch==2.13.0 onnx onnxscript
+
+clean:
+	rm -rf $(VENV) .pytest_cache build *.egg-info
