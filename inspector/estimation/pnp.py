@@ -1,0 +1,235 @@
+"""Camera pose from 2D-3D module correspondences (the paper's EPnP step).
+
+The paper solves the Perspective-n-Point problem with EPnP on the associated module points
+(module centres for the CNN detectors, module corners for the edge method), takes the camera
+centre as C = -R^T t and judges the estimate by its reprojection error eps_r.
+
+Decisions this module makes where the paper is silent
+------------------------------------------------------
+* eps_r is the **RMS** reprojection error over all points, in distorted image pixels:
+  sqrt(mean_i ||project(X_i) - u_i||^2), the same definition as OpenCV's
+  ``solvePnPGeneric(..., reprojectionError)``.
+* OpenCV's EPnP has no planar branch: on exactly coplanar points (one bench on flat ground,
+  which is what a row flight sees most of the time) it returns poses that are metres off even
+  on noise-free data (measured: 16-18 m error on one 26x2 bench seen from 13 m). When the
+  world points are (near-)coplanar we therefore also solve with IPPE (OpenCV's planar PnP)
+  and keep whichever of the two has the smaller eps_r; `PnPResult.method` says which.
+* Degenerate inputs are refused with a reason instead of returning garbage: fewer than
+  4 points, collinear world points (all centres of ONE line of modules are collinear: use
+  corners, or two or more lines), non-finite values, points behind the camera.
+* The pose covariance is first-order: Sigma = s^2 (J^T J)^-1 with J the Jacobian of the
+  projected pixels with respect to [world-frame rotation perturbation (rad), camera centre
+  (m)] and s the residual standard deviation per pixel coordinate (floored by
+  `min_sigma_px`, because a perfect fit does not mean a perfect measurement).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from inspector.camera import CameraModel, project_points
+from inspector.types import Pose
+
+#: Smallest / largest singular value of the centred world points below which they are a line.
+COLLINEAR_TOL = 1e-3
+#: Ratio s3/s1 below which the points are treated as (near-)planar and IPPE is tried as well.
+PLANAR_TOL = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class PnPResult:
+    """Outcome of one PnP solve.
+
+    Attributes
+    ----------
+    pose : T_world_from_cam (camera centre C = -R^T t), None when not ok
+    eps_r_px : RMS reprojection error over all points [px] (inf when not ok)
+    n_points : number of 2D-3D correspondences used
+    ok : True when a pose was estimated
+    reason : "" when ok, else why not ("too few points", "collinear", ...)
+    method : solver that produced the pose ("epnp", "ippe", "+lm", "+vvs" suffixes)
+    residuals_px : (N,) per-point reprojection error [px] or None
+    cov : (6, 6) covariance of [rotation perturbation in world frame (rad), position (m)]
+        or None; the rotation perturbation d acts as R = exp([d]x) R_hat
+    """
+
+    pose: Pose | None
+    eps_r_px: float
+    n_points: int
+    ok: bool
+    reason: str = ""
+    method: str = ""
+    residuals_px: np.ndarray | None = None
+    cov: np.ndarray | None = None
+
+    @property
+    def position_cov_m2(self) -> np.ndarray | None:
+        """(3, 3) position block of `cov` [m^2]."""
+        return None if self.cov is None else self.cov[3:, 3:]
+
+    @property
+    def rotation_cov_rad2(self) -> np.ndarray | None:
+        """(3, 3) rotation block of `cov` [rad^2]."""
+        return None if self.cov is None else self.cov[:3, :3]
+
+
+def _fail(n: int, reason: str) -> PnPResult:
+    return PnPResult(None, float("inf"), n, False, reason)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrix [v]x of a 3-vector."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) [rad] -> rotation matrix (Rodrigues)."""
+    w = np.asarray(w, float)
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3) + skew(w)
+    k = skew(w / th)
+    return np.eye(3) + np.sin(th) * k + (1.0 - np.cos(th)) * (k @ k)
+
+
+def so3_log(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> rotation vector (3,) [rad], angle in [0, pi]."""
+    r = np.asarray(r, float)
+    c = (np.trace(r) - 1.0) / 2.0
+    c = min(1.0, max(-1.0, c))
+    th = float(np.arccos(c))
+    if th < 1e-7:
+        return 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if np.pi - th < 1e-4:
+        # near pi: axis from the symmetric part
+        m = (r + np.eye(3)) / 2.0
+        i = int(np.argmax(np.diag(m)))
+        axis = m[:, i] / np.sqrt(max(m[i, i], 1e-12))
+        axis /= np.linalg.norm(axis)
+        return th * axis
+    return th / (2.0 * np.sin(th)) * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+
+
+def reprojection_residuals_px(cam: CameraModel, pose: Pose, image_px: np.ndarray, world_m: np.ndarray) -> np.ndarray:
+    """Per-point reprojection error ||project(X_i) - u_i|| [px] (distorted pixels)."""
+    px, _ = project_points(cam, pose, world_m)
+    return np.linalg.norm(px - image_px, axis=1)
+
+
+def pose_covariance(cam: CameraModel, pose: Pose, world_m: np.ndarray, sigma_px: float) -> np.ndarray | None:
+    """First-order covariance (6, 6) of [world rotation perturbation (rad), centre (m)].
+
+    Numerical central-difference Jacobian of the distorted projections; Sigma = sigma^2 (J^T J)^-1.
+    Returns None when J^T J is singular (degenerate geometry).
+    """
+    n = world_m.shape[0]
+    jac = np.empty((2 * n, 6))
+    h_rot, h_pos = 1e-6, 1e-5
+    for k in range(6):
+        d = np.zeros(6)
+        h = h_rot if k < 3 else h_pos
+        d[k] = h
+        cols = []
+        for sgn in (1.0, -1.0):
+            r = so3_exp(sgn * d[:3]) @ pose.r_world_from_cam
+            c = pose.position_m + sgn * d[3:]
+            px, _ = project_points(cam, Pose(r, c), world_m)
+            cols.append(px.reshape(-1))
+        jac[:, k] = (cols[0] - cols[1]) / (2 * h)
+    jtj = jac.T @ jac
+    if np.linalg.cond(jtj) > 1e14:
+        return None
+    return sigma_px**2 * np.linalg.inv(jtj)
+
+
+def _solve(flag_name: str, world: np.ndarray, img: np.ndarray, cam: CameraModel):
+    import cv2
+
+    try:
+        ok, rvec, tvec = cv2.solvePnP(world, img, cam.k, cam.dist_array, flags=getattr(cv2, flag_name))
+    except cv2.error:
+        return None
+    if not ok or rvec is None or np.asarray(rvec).size != 3 or not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
+        return None
+    return np.asarray(rvec, float).reshape(3, 1), np.asarray(tvec, float).reshape(3, 1)
+
+
+def estimate_pose(image_px: np.ndarray, world_m: np.ndarray, cam: CameraModel, *, refine: bool | str = False,
+                  min_points: int = 4, min_sigma_px: float = 0.5, with_covariance: bool = True) -> PnPResult:
+    """EPnP pose of the camera from 2D-3D correspondences.
+
+    Parameters
+    ----------
+    image_px : (N, 2) observed points in distorted image pixels [px]
+    world_m : (N, 3) the same points in the plant model frame (ENU) [m]; module centres
+        and/or corners, from one or several benches and rows
+    cam : camera intrinsics and distortion
+    refine : False, True / "lm" (cv2.solvePnPRefineLM) or "vvs" (cv2.solvePnPRefineVVS):
+        optional non-linear refinement of the EPnP result on all points
+    min_points : refuse below this many points (EPnP needs 4)
+    min_sigma_px : floor of the per-coordinate pixel noise used for the covariance [px]
+    with_covariance : compute `cov` (costs 12 projections of the N points)
+
+    Returns
+    -------
+    PnPResult with the pose T_world_from_cam, the RMS reprojection error eps_r [px], the point
+    count and, when not ok, the reason.
+    """
+    import cv2
+
+    img = np.asarray(image_px, np.float64).reshape(-1, 2)
+    world = np.asarray(world_m, np.float64).reshape(-1, 3)
+    n = img.shape[0]
+    if world.shape[0] != n:
+        raise ValueError(f"estimate_pose: {n} image points but {world.shape[0]} world points")
+    if n < max(4, min_points):
+        return _fail(n, f"too few points ({n} < {max(4, min_points)})")
+    if not (np.all(np.isfinite(img)) and np.all(np.isfinite(world))):
+        return _fail(n, "non-finite coordinates")
+    s = np.linalg.svd(world - world.mean(axis=0), compute_uv=False)
+    if s[0] < 1e-9 or s[1] / s[0] < COLLINEAR_TOL:
+        return _fail(n, "collinear world points (one line of module centres: use corners or 2+ lines)")
+    candidates: list[tuple[str, np.ndarray, np.ndarray]] = []
+    sol = _solve("SOLVEPNP_EPNP", world, img, cam)
+    if sol is not None:
+        candidates.append(("epnp", *sol))
+    if s[2] / s[0] < PLANAR_TOL:
+        sol = _solve("SOLVEPNP_IPPE", world, img, cam)
+        if sol is not None:
+            candidates.append(("ippe", *sol))
+    if not candidates:
+        return _fail(n, "solver failed")
+    best = None
+    for method, rvec, tvec in candidates:
+        if refine:
+            kind = "vvs" if refine == "vvs" else "lm"
+            rvec, tvec = rvec.copy(), tvec.copy()
+            try:
+                if kind == "vvs":
+                    rvec, tvec = cv2.solvePnPRefineVVS(world, img, cam.k, cam.dist_array, rvec, tvec)
+                else:
+                    rvec, tvec = cv2.solvePnPRefineLM(world, img, cam.k, cam.dist_array, rvec, tvec)
+            except cv2.error:
+                pass
+            method = f"{method}+{kind}"
+        pose = Pose.from_opencv(rvec, tvec)
+        res = reprojection_residuals_px(cam, pose, img, world)
+        eps = float(np.sqrt(np.mean(res**2)))
+        if not np.isfinite(eps):
+            continue
+        if best is None or eps < best[1]:
+            best = (pose, eps, res, method)
+    if best is None:
+        return _fail(n, "solver produced no finite pose")
+    pose, eps, res, method = best
+    depth = (world - pose.position_m) @ pose.r_world_from_cam[:, 2]
+    if np.any(depth <= 0):
+        return PnPResult(None, eps, n, False, f"{int(np.sum(depth <= 0))} points behind the camera", method, res)
+    cov = None
+    if with_covariance:
+        dof = max(2 * n - 6, 1)
+        sigma = max(float(np.sqrt(np.sum(res**2) / dof)), min_sigma_px)
+        cov = pose_covariance(cam, pose, world, sigma)
+    return PnPResult(pose, eps, n, True, "", method, res, cov)

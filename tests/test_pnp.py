@@ -1,0 +1,136 @@
+"""EPnP on synthetic plant correspondences: exactness, noise behaviour, degenerate inputs."""
+
+import numpy as np
+import pytest
+
+from inspector.camera import h20t_wide_1080p, look_at, project_points
+from inspector.estimation.pnp import estimate_pose, so3_exp, so3_log
+from inspector.plant import LayoutSpec, generate_layout
+from inspector.types import rotation_angle_deg
+
+ORIGIN = (14.0, 50.0, 300.0)
+
+
+def two_row_plant(terrain_m: float = 0.0):
+    return generate_layout(LayoutSpec(benches_cols=((26, 26, 25), (26, 26, 25)), terrain_amplitude_m=terrain_m,
+                                      terrain_wavelength_m=40.0), "t", ORIGIN)
+
+
+def row_view(plant, along_m: float = 0.0, standoff_m: float = 12.0, height_m: float = 6.0, row: int = 0):
+    """A camera in front of `row` looking at the point `along_m` metres along the row."""
+    idx = plant.row_modules(row)
+    first = plant.centers_m[idx[0]]
+    axis = plant.row_axis(row)
+    normal = plant.row_normal(row)
+    target = first + axis * along_m
+    flat_n = np.array([normal[0], normal[1], 0.0])
+    flat_n /= np.linalg.norm(flat_n)
+    cam_m = target + flat_n * standoff_m + np.array([0.0, 0.0, height_m])
+    return look_at(cam_m, target)
+
+
+def visible(plant, cam, pose, row=None):
+    idx = plant.modules_in_frustum(cam, pose, margin_px=2.0)
+    if row is not None:
+        idx = idx[plant.rows_of[idx] == row]
+    return idx
+
+
+def test_epnp_recovers_pose_from_exact_centres_of_two_rows():
+    plant, cam = two_row_plant(), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=15.0, standoff_m=14.0, height_m=8.0)
+    idx = visible(plant, cam, pose_true)
+    assert len(set(plant.rows_of[idx])) == 2  # non-coplanar: both rows in view
+    px, _ = project_points(cam, pose_true, plant.centers_m[idx])
+    res = estimate_pose(px, plant.centers_m[idx], cam)
+    assert res.ok and res.method == "epnp"
+    assert np.linalg.norm(res.pose.position_m - pose_true.position_m) < 1e-6
+    assert rotation_angle_deg(res.pose.r_world_from_cam, pose_true.r_world_from_cam) < 1e-5
+    assert res.eps_r_px < 1e-4 and res.n_points == len(idx)
+
+
+def test_exact_corners_of_one_planar_bench_recovered():
+    # coplanar points: OpenCV's EPnP alone is metres off here; the IPPE fallback must win
+    plant, cam = two_row_plant(), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=5.0, standoff_m=10.0)
+    idx = visible(plant, cam, pose_true, row=0)
+    idx = idx[plant.benches_of[idx] == 0]
+    world = plant.corners_m[idx].reshape(-1, 3)
+    px, _ = project_points(cam, pose_true, world)
+    res = estimate_pose(px, world, cam)
+    assert res.ok
+    assert np.linalg.norm(res.pose.position_m - pose_true.position_m) < 1e-6
+
+
+def test_error_grows_linearly_with_pixel_noise_and_matches_covariance():
+    plant, cam = two_row_plant(terrain_m=0.5), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=20.0, standoff_m=12.0)
+    idx = visible(plant, cam, pose_true, row=0)
+    world = plant.centers_m[idx]
+    px0, _ = project_points(cam, pose_true, world)
+    rng = np.random.default_rng(1)
+    mean_err, mean_pred = [], []
+    for sigma in (0.5, 1.0, 2.0, 4.0):
+        errs, preds = [], []
+        for _ in range(25):
+            res = estimate_pose(px0 + rng.normal(0.0, sigma, px0.shape), world, cam, min_sigma_px=0.0)
+            assert res.ok
+            errs.append(np.sum((res.pose.position_m - pose_true.position_m) ** 2))
+            preds.append(np.trace(res.position_cov_m2))
+        mean_err.append(np.sqrt(np.mean(errs)))
+        mean_pred.append(np.sqrt(np.mean(preds)))
+        # eps_r estimates the pixel noise: RMS of 2D residuals ~ sigma*sqrt(2*(N-3)/N)
+        assert 0.8 * sigma < res.eps_r_px < 2.0 * sigma
+    mean_err, mean_pred = np.array(mean_err), np.array(mean_pred)
+    assert np.all(np.diff(mean_err) > 0)
+    ratios = mean_err[1:] / mean_err[:-1]  # doubling the noise roughly doubles the error
+    assert np.all((ratios > 1.4) & (ratios < 2.8)), ratios
+    # first-order covariance predicts the RMS position error within a factor 2
+    assert np.all((mean_err / mean_pred > 0.5) & (mean_err / mean_pred < 2.0)), (mean_err, mean_pred)
+
+
+def test_degenerate_inputs_refused_with_reason():
+    plant, cam = two_row_plant(), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=10.0)
+    idx = visible(plant, cam, pose_true, row=0)
+    one_line = idx[(plant.lines_of[idx] == 0) & (plant.benches_of[idx] == 0)]
+    px, _ = project_points(cam, pose_true, plant.centers_m[one_line])
+    res = estimate_pose(px, plant.centers_m[one_line], cam)
+    assert not res.ok and "collinear" in res.reason and res.pose is None
+    # corners of the same single line are fine
+    world = plant.corners_m[one_line].reshape(-1, 3)
+    pxc, _ = project_points(cam, pose_true, world)
+    res = estimate_pose(pxc, world, cam)
+    assert res.ok and np.linalg.norm(res.pose.position_m - pose_true.position_m) < 1e-5
+    res = estimate_pose(px[:3], plant.centers_m[one_line][:3], cam)
+    assert not res.ok and "too few" in res.reason
+    bad = px.copy()
+    bad[0, 0] = np.nan
+    res = estimate_pose(bad, plant.centers_m[one_line], cam)
+    assert not res.ok and "non-finite" in res.reason
+    with pytest.raises(ValueError):
+        estimate_pose(px, plant.centers_m[one_line][:-1], cam)
+
+
+@pytest.mark.parametrize("kind", ["lm", "vvs"])
+def test_refinement_does_not_increase_reprojection_error(kind):
+    plant, cam = two_row_plant(terrain_m=0.5), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=30.0)
+    idx = visible(plant, cam, pose_true, row=0)
+    world = plant.centers_m[idx]
+    px, _ = project_points(cam, pose_true, world)
+    px = px + np.random.default_rng(2).normal(0.0, 2.0, px.shape)
+    plain = estimate_pose(px, world, cam)
+    refined = estimate_pose(px, world, cam, refine=kind)
+    assert refined.ok and refined.method.endswith(kind)
+    assert refined.eps_r_px <= plain.eps_r_px + 1e-9
+
+
+def test_so3_log_exp_round_trip_including_near_pi():
+    rng = np.random.default_rng(3)
+    for th in (0.0, 1e-9, 0.3, 2.0, np.pi - 1e-6):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        w = th * axis
+        r = so3_exp(w)
+        assert np.allclose(so3_exp(so3_log(r)), r, atol=1e-6)
