@@ -1,0 +1,143 @@
+"""U-Net detector and pre-segmenter: the whole pre/infer/post chain against known rectangles.
+
+The network is a tiny ONNX graph built here (brightness -> probability at 1/2 resolution), so
+the tests check our resize/pad/threshold/opening/rectangle/mapping code, not trained weights.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from inspector.errors import DetectorInputError, WeightsError
+from inspector.vision.postprocess import OrientedBox, quad_iou
+from inspector.vision.unet import PreSegmenter, UNetDetector
+
+
+def brightness_net(path, in_wh=(480, 272), pool=2, gain=40.0):
+    """ONNX: p = sigmoid(gain * (avgpool(mean_rgb(x)) - 0.5)), output at 1/pool resolution."""
+    w, h = in_wh
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["gray"], axes=[1], keepdims=1),
+        helper.make_node("AveragePool", ["gray"], ["pooled"], kernel_shape=[pool, pool], strides=[pool, pool]),
+        helper.make_node("Sub", ["pooled", "half"], ["centered"]),
+        helper.make_node("Mul", ["centered", "gain"], ["logit"]),
+        helper.make_node("Sigmoid", ["logit"], ["mask"]),
+    ]
+    inits = [helper.make_tensor("half", TensorProto.FLOAT, [], [0.5]),
+             helper.make_tensor("gain", TensorProto.FLOAT, [], [gain])]
+    graph = helper.make_graph(
+        nodes, "brightness",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, h, w])],
+        [helper.make_tensor_value_info("mask", TensorProto.FLOAT, [1, 1, h // pool, w // pool])],
+        inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return path
+
+
+def scene(boxes, wh=(1920, 1080)):
+    img = np.full((wh[1], wh[0], 3), 25, np.uint8)
+    for b in boxes:
+        cv2.fillConvexPoly(img, np.round(b.corners()).astype(np.int32), (235, 230, 225))
+    return img
+
+
+TRUTH = [
+    OrientedBox((400.0, 300.0), (150.0, 250.0), 0.0),
+    OrientedBox((1000.0, 520.0), (220.0, 130.0), np.radians(12.0)),
+    OrientedBox((1500.0, 800.0), (120.0, 200.0), np.radians(-20.0)),
+]
+
+
+@pytest.fixture(scope="module")
+def net_path(tmp_path_factory):
+    return brightness_net(tmp_path_factory.mktemp("unet") / "bright.onnx")
+
+
+def match(dets, truth, min_iou):
+    for t in truth:
+        ious = [quad_iou(d.corners_px, t.corners()) for d in dets.modules]
+        assert ious and max(ious) >= min_iou, (t, ious)
+
+
+def test_recovers_rectangles_at_full_resolution(net_path):
+    det = UNetDetector(weights=net_path, threads=1)
+    dets = det.detect(scene(TRUTH))
+    assert len(dets.modules) == 3
+    match(dets, TRUTH, 0.90)
+    for t in TRUTH:
+        d = min(dets.modules, key=lambda m: np.hypot(m.center_px[0] - t.center_px[0], m.center_px[1] - t.center_px[1]))
+        assert np.hypot(d.center_px[0] - t.center_px[0], d.center_px[1] - t.center_px[1]) < 4.0
+        assert abs(d.angle_rad - t.angle_rad) < np.radians(3.0)
+        assert abs(d.size_px[0] - t.size_px[0]) < 10 and abs(d.size_px[1] - t.size_px[1]) < 10
+        # TL is up-left of the centre in the box frame; corners are TL, TR, BR, BL
+        tl, tr, br, bl = d.corners_px
+        assert tr[0] > tl[0] and bl[1] > tl[1] and br[0] > bl[0]
+    assert set(dets.timings_ms) == {"pre", "infer", "post", "total"}
+    assert dets.method == "unet"
+    assert all(0.8 < m.score <= 1.0 for m in dets.modules)
+
+
+def test_other_image_size_maps_back(net_path):
+    # 1280x720: same content aspect, rectangles scaled by 2/3
+    s = 1280 / 1920
+    truth = [OrientedBox((b.center_px[0] * s, b.center_px[1] * s), (b.size_px[0] * s, b.size_px[1] * s),
+                         b.angle_rad) for b in TRUTH]
+    dets = UNetDetector(weights=net_path, threads=1).detect(scene(truth, (1280, 720)))
+    assert len(dets.modules) == 3
+    match(dets, truth, 0.88)
+
+
+def test_erosion_splits_touching_modules_and_drops_specks(net_path):
+    a = OrientedBox((600.0, 500.0), (160.0, 260.0), 0.0)
+    b = OrientedBox((764.0, 500.0), (160.0, 260.0), 0.0)  # 4 px gap: merged at mask resolution
+    img = scene([a, b])
+    cv2.rectangle(img, (660, 495), (704, 505), (235, 230, 225), -1)  # a thin bridge between them
+    cv2.circle(img, (1500, 200), 14, (235, 230, 225), -1)  # a speck (smaller than the kernel)
+    merged = UNetDetector(weights=net_path, threads=1, open_px=0, min_area_px=1).detect(img)
+    split = UNetDetector(weights=net_path, threads=1, open_px=2).detect(img)
+    assert len(merged.modules) == 2  # a+b as one blob, plus the speck
+    assert len(split.modules) == 2
+    match(split, [a, b], 0.8)
+
+
+def test_empty_image_gives_no_detections(net_path):
+    dets = UNetDetector(weights=net_path, threads=1).detect(np.zeros((1080, 1920, 3), np.uint8))
+    assert dets.modules == ()
+
+
+@pytest.mark.parametrize("bad", [np.zeros((1080, 1920), np.uint8), np.zeros((1080, 1920, 3), np.float32),
+                                 np.zeros((1080, 1920, 4), np.uint8), [[1, 2, 3]]])
+def test_bad_input_is_rejected(net_path, bad):
+    det = UNetDetector(weights=net_path, threads=1)
+    with pytest.raises(DetectorInputError):
+        det.detect(bad)
+
+
+def test_missing_and_garbage_weights(tmp_path):
+    with pytest.raises(WeightsError, match="nope.onnx"):
+        UNetDetector(weights=tmp_path / "nope.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not an onnx model")
+    with pytest.raises(WeightsError, match="junk.onnx"):
+        UNetDetector(weights=junk)
+
+
+def test_presegmenter_mask_at_image_resolution(tmp_path):
+    path = brightness_net(tmp_path / "pre.onnx", in_wh=(400, 240))
+    pre = PreSegmenter(weights=path, threads=1, threshold=0.5)
+    assert pre.net.content_wh == (400, 225)
+    region = OrientedBox((960.0, 600.0), (1400.0, 300.0), np.radians(5.0))
+    img = scene([region])
+    m = pre.mask(img)
+    assert m.shape == (1080, 1920) and m.dtype == np.uint8
+    truth = np.zeros((1080, 1920), np.uint8)
+    cv2.fillConvexPoly(truth, np.round(region.corners()).astype(np.int32), 255)
+    inter = np.count_nonzero((m > 0) & (truth > 0))
+    union = np.count_nonzero((m > 0) | (truth > 0))
+    assert inter / union > 0.95
