@@ -1,0 +1,349 @@
+"""Visual anchor points (paper: "Detection of Visual Anchor Points for Navigation").
+
+Two anchor types, training-free, working on any detector's `Structure`:
+
+- **bench gaps**: spacing candidates (1 + th) d_med < d_ij < 2 (1 - th) d_med from
+  `structure` (plus "wide" spacings, which may be missing modules or a gap wider than a
+  module) confirmed by the intensity histogram of the transition patch between the two
+  modules: a gap shows ground/shadow, an inter-module joint shows module frames and cells,
+  a missed module shows module cells. A candidate is confirmed when its patch histogram is
+  far (Bhattacharyya distance) from both the adjacent module interiors and the adjacent
+  joints of the same line, so it works whether the ground is darker (the paper's case) or
+  lighter than the modules, and for light and dark module types.
+- **bench ends**: the first/last column of a row group with nothing beyond it: no detection
+  (not even a border-cut one) on the line within `end_clearance` module pitches, that space
+  fully inside the image, and the patch just beyond the end unlike a module.
+
+The gap point is the centre of the gap: the mean of the facing outer corners of the top line
+and of the bottom line of the row group, i.e. midway between the facing bench ends at
+mid-height of the bench (DESIGN.md), in distorted pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from inspector.vision.structure import Structure
+
+
+@dataclass(frozen=True, slots=True)
+class AnchorParams:
+    """Anchor thresholds.
+
+    hist_bins : intensity histogram bins [-]
+    min_hist_dist : smallest Bhattacharyya distance of a confirmed gap patch to the adjacent
+        module interiors and joints [-]
+    patch_min_width : transition patch width at least this fraction of the module width [-]
+    patch_height : patch height as a fraction of the module height (centred) [-]
+    end_clearance : empty pitches required beyond a bench end (must exceed the bench gap) [-]
+    end_module_dist : Bhattacharyya distance the beyond-end patch must keep from modules [-]
+    align_tol : ends / gaps of different lines match within this fraction of a pitch [-]
+    """
+
+    hist_bins: int = 16
+    min_hist_dist: float = 0.1
+    patch_min_width: float = 0.3
+    patch_height: float = 0.6
+    end_clearance: float = 2.0
+    end_module_dist: float = 0.3
+    align_tol: float = 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class GapAnchor:
+    """A confirmed bench gap of one row group.
+
+    row_group : index into Structure.rows
+    pairs : (line, a, b) per line where it was seen (a, b index Line.members, flight order)
+    point_px : gap centre (distorted px) at mid-height of the row group
+    score : the smallest histogram distance over the lines (confidence) [-]; inf without image
+    """
+
+    row_group: int
+    pairs: tuple[tuple[int, int, int], ...]
+    point_px: tuple[float, float]
+    score: float
+
+
+@dataclass(frozen=True, slots=True)
+class BenchEndAnchor:
+    """A bench end: side "start" (before the first module along the flight) or "end"."""
+
+    row_group: int
+    side: str
+    members: tuple[tuple[int, int], ...]  # (line, index into Line.members) of the end modules
+    point_px: tuple[float, float]  # outer edge centre of the end column, mid-height
+    score: float
+
+
+@dataclass(frozen=True, slots=True)
+class Anchors:
+    gaps: tuple[GapAnchor, ...]
+    ends: tuple[BenchEndAnchor, ...]
+
+
+# --------------------------------------------------------------------------- patches
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if image.ndim == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return image
+
+
+def patch_histogram(gray: np.ndarray, centre_px: np.ndarray, along: np.ndarray, half_len_px: float,
+                    half_h_px: float, bins: int = 32) -> np.ndarray | None:
+    """Normalised intensity histogram of an oriented rectangle (None if outside the image)."""
+    import cv2
+
+    a = np.asarray(along, float) / np.linalg.norm(along)
+    n = np.array([-a[1], a[0]])
+    c = np.asarray(centre_px, float)
+    quad = np.array([c - a * half_len_px - n * half_h_px, c + a * half_len_px - n * half_h_px,
+                     c + a * half_len_px + n * half_h_px, c - a * half_len_px + n * half_h_px])
+    h, w = gray.shape[:2]
+    x0, y0 = np.floor(quad.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(quad.max(axis=0)).astype(int) + 1
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    roi = gray[y0:y1, x0:x1]
+    mask = np.zeros(roi.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(quad - [x0, y0]).astype(np.int32)], 255)
+    if mask.sum() == 0:
+        return None
+    hist = cv2.calcHist([roi], [0], mask, [bins], [0, 256]).ravel()
+    return hist / max(hist.sum(), 1e-9)
+
+
+def hist_distance(h1: np.ndarray, h2: np.ndarray) -> float:
+    """Bhattacharyya distance of two normalised histograms (0 = identical, 1 = disjoint)."""
+    bc = float(np.sum(np.sqrt(np.asarray(h1) * np.asarray(h2))))
+    return float(np.sqrt(max(0.0, 1.0 - bc)))
+
+
+def _facing(corners: np.ndarray, along: np.ndarray, forward: bool) -> np.ndarray:
+    """The two corners of a quad on its forward (or backward) side along `along`, top first."""
+    t = corners @ along
+    k = np.argsort(t)[-2:] if forward else np.argsort(t)[:2]
+    pts = corners[k]
+    nrm = np.array([-along[1], along[0]])
+    if nrm[1] < 0:
+        nrm = -nrm
+    return pts[np.argsort(pts @ nrm)]
+
+
+class _LinePatches:
+    """Transition patches of one line (helper of `detect_gaps` / `detect_bench_ends`)."""
+
+    def __init__(self, s: Structure, li: int, gray: np.ndarray | None, p: AnchorParams) -> None:
+        self.s, self.li, self.gray, self.p = s, li, gray, p
+        ln = s.lines[li]
+        self.line = ln
+        self.along = ln.direction
+        idx = list(ln.members)
+        self.w = float(np.median(s.extents_px[idx, 0]))
+        self.h = float(np.median(s.extents_px[idx, 1]))
+        self._joint_ref: np.ndarray | None = None
+        self._joint_spread = 0.0
+        self._module_ref: np.ndarray | None = None
+
+    def corners(self, k: int) -> np.ndarray:
+        return np.asarray(self.s.detections[self.line.members[k]].corners_px, float)
+
+    def transition(self, a: int, b: int) -> np.ndarray | None:
+        if self.gray is None:
+            return None
+        fa = _facing(self.corners(a), self.along, True)
+        fb = _facing(self.corners(b), self.along, False)
+        c = 0.25 * (fa.sum(axis=0) + fb.sum(axis=0))
+        gap = float(np.median((fb - fa) @ self.along))
+        half = max(0.5 * gap * 0.8, 0.5 * self.p.patch_min_width * self.w)
+        return patch_histogram(self.gray, c, self.along, half, 0.5 * self.p.patch_height * self.h, self.p.hist_bins)
+
+    def joint_reference(self) -> tuple[np.ndarray | None, float]:
+        """Mean histogram of the line's joint patches and their median distance to it."""
+        if self._joint_ref is None and self.gray is not None:
+            hs = [self.transition(sp.i, sp.i + 1) for sp in self.line.spacings if sp.kind == "joint"]
+            hs = [h for h in hs if h is not None]
+            if len(hs) >= 2:
+                ref = np.mean(hs, axis=0)
+                self._joint_ref = ref
+                self._joint_spread = float(np.median([hist_distance(h, ref) for h in hs]))
+        return self._joint_ref, self._joint_spread
+
+    def interior(self, k: int) -> np.ndarray | None:
+        """Histogram of the central part of module k."""
+        if self.gray is None:
+            return None
+        c = self.corners(k).mean(axis=0)
+        return patch_histogram(self.gray, c, self.along, 0.3 * self.w, 0.5 * self.p.patch_height * self.h,
+                               self.p.hist_bins)
+
+    def gap_score(self, a: int, b: int) -> float | None:
+        """How unlike its surroundings the transition a -> b looks (0 = alike, 1 = disjoint).
+
+        The smaller of the Bhattacharyya distances to the two modules' interiors and to the
+        nearest joints of the same line (same bench, same module type, same lighting): a missed
+        module looks like the interiors, a joint like the joints, a bench gap like neither.
+        """
+        h = self.transition(a, b)
+        if h is None:
+            return None
+        refs = [self.interior(a), self.interior(b)]
+        sp = self.line.spacings
+        for j in (a - 1, b):
+            if 0 <= j < len(sp) and sp[j].kind == "joint":
+                refs.append(self.transition(j, j + 1))
+        refs = [r for r in refs if r is not None]
+        if len(refs) < 2:
+            return None
+        return float(min(hist_distance(h, r) for r in refs))
+
+    def module_reference(self) -> np.ndarray | None:
+        if self._module_ref is None and self.gray is not None:
+            hs = [self.interior(k) for k in range(len(self.line))]
+            hs = [h for h in hs if h is not None]
+            if hs:
+                self._module_ref = np.mean(hs, axis=0)
+        return self._module_ref
+
+
+# --------------------------------------------------------------------------- gaps
+
+
+def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = AnchorParams()) -> list[GapAnchor]:
+    """Bench gaps confirmed by transition-patch histograms, merged over the lines of each row group.
+
+    Without an image only the paper's spacing candidates (not the "wide" ones) are returned,
+    with score inf.
+    """
+    gray = None if image is None else _gray(image)
+    found: dict[int, list[tuple[int, int, int, float]]] = {}
+    li_group = {li: gi for gi, g in enumerate(s.rows) for li in g}
+    for cand in s.gap_candidates:
+        lp = _LinePatches(s, cand.line, gray, params)
+        if gray is None:
+            if cand.wide:
+                continue
+            score = float("inf")
+        else:
+            sc = lp.gap_score(cand.a, cand.b)
+            if sc is None or sc < params.min_hist_dist:
+                continue
+            score = sc
+        found.setdefault(li_group[cand.line], []).append((cand.line, cand.a, cand.b, score))
+    out = []
+    for gi, items in found.items():
+        # merge per-line gaps at the same along-line position
+        ln0 = s.lines[s.rows[gi][0]]
+        along = ln0.direction
+        pos = []
+        for li, a, b, sc in items:
+            ca = np.asarray(s.detections[s.lines[li].members[a]].corners_px, float)
+            cb = np.asarray(s.detections[s.lines[li].members[b]].corners_px, float)
+            pos.append(0.5 * (ca.mean(axis=0) + cb.mean(axis=0)) @ along)
+        w = float(np.median(s.extents_px[list(ln0.members), 0]))
+        order = np.argsort(pos)
+        clusters: list[list[int]] = []
+        for k in order:
+            if clusters and pos[k] - pos[clusters[-1][-1]] < params.align_tol * w:
+                clusters[-1].append(int(k))
+            else:
+                clusters.append([int(k)])
+        for cl in clusters:
+            its = [items[k] for k in cl]
+            its.sort(key=lambda it: s.lines[it[0]].offset_px)
+            top, bot = its[0], its[-1]
+            pts = []
+            for (li, a, b, _), row_side in ((top, 0), (bot, 1)):
+                ln = s.lines[li]
+                fa = _facing(np.asarray(s.detections[ln.members[a]].corners_px, float), along, True)
+                fb = _facing(np.asarray(s.detections[ln.members[b]].corners_px, float), along, False)
+                if len(its) == 1:
+                    pts += [fa[0], fa[1], fb[0], fb[1]]
+                else:
+                    pts += [fa[row_side], fb[row_side]]
+            c = np.mean(pts, axis=0)
+            out.append(GapAnchor(gi, tuple((li, a, b) for li, a, b, _ in its), (float(c[0]), float(c[1])),
+                                 float(min(it[3] for it in its))))
+    return out
+
+
+# --------------------------------------------------------------------------- bench ends
+
+
+def detect_bench_ends(s: Structure, image: np.ndarray | None, width: int, height: int,
+                      params: AnchorParams = AnchorParams()) -> list[BenchEndAnchor]:
+    """Row-group ends with nothing beyond them (see the module docstring)."""
+    gray = None if image is None else _gray(image)
+    raw_c = np.array([d.center_px for d in s.raw], float).reshape(-1, 2)
+    out = []
+    for gi, group in enumerate(s.rows):
+        for side in ("start", "end"):
+            ends = []
+            for li in group:
+                ln = s.lines[li]
+                k = 0 if side == "start" else len(ln) - 1
+                ends.append((li, k))
+            along = s.lines[group[0]].direction
+            sign = -1.0 if side == "start" else 1.0
+            ts = []
+            for li, k in ends:
+                ts.append(np.asarray(s.detections[s.lines[li].members[k]].center_px, float) @ along)
+            w = float(np.median(s.extents_px[[s.lines[li].members[k] for li, k in ends], 0]))
+            h = float(np.median(s.extents_px[[s.lines[li].members[k] for li, k in ends], 1]))
+            t_end = max(ts) if side == "end" else min(ts)
+            # every line of the group ends at the same column (a line whose end module was
+            # missed is one pitch short: then this is not a confirmed end in this frame)
+            if (np.abs(np.asarray(ts) - t_end) > params.align_tol * w).any():
+                continue
+            ok = True
+            score = float("inf")
+            pts = []
+            for li, k in ends:
+                lp = _LinePatches(s, li, gray, params)
+                c = np.asarray(s.detections[s.lines[li].members[k]].corners_px, float)
+                outer = _facing(c, along, side == "end")
+                edge_mid = outer.mean(axis=0)
+                pts.append(outer)
+                far = edge_mid + sign * along * params.end_clearance * lp.w * 1.02
+                if not (0 <= far[0] <= width - 1 and 0 <= far[1] <= height - 1):
+                    ok = False
+                    break
+                # no detection (even border-cut) beyond the end on this line within the clearance
+                nrm = np.array([-along[1], along[0]])
+                rel = raw_c - edge_mid
+                beyond = sign * (rel @ along)
+                across = np.abs(rel @ nrm)
+                if ((beyond > 0) & (beyond < params.end_clearance * lp.w * 1.02 + 0.5 * lp.w) & (across < 0.5 * lp.h)).any():
+                    ok = False
+                    break
+                if gray is not None:
+                    mref = lp.module_reference()
+                    hb = patch_histogram(gray, edge_mid + sign * along * 0.5 * lp.w, along, 0.3 * lp.w,
+                                         0.5 * params.patch_height * lp.h, params.hist_bins)
+                    if mref is None or hb is None:
+                        ok = False
+                        break
+                    dist = hist_distance(hb, mref)
+                    score = min(score, dist)
+                    if dist < params.end_module_dist:
+                        ok = False
+                        break
+            if not ok:
+                continue
+            allp = np.concatenate(pts)
+            c = allp.mean(axis=0)
+            out.append(BenchEndAnchor(gi, side, tuple(ends), (float(c[0]), float(c[1])), score))
+    return out
+
+
+def detect_anchors(s: Structure, image: np.ndarray | None, width: int, height: int,
+                   params: AnchorParams = AnchorParams()) -> Anchors:
+    """Bench gaps and bench ends of one frame."""
+    return Anchors(tuple(detect_gaps(s, image, params)), tuple(detect_bench_ends(s, image, width, height, params)))

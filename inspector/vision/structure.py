@@ -1,0 +1,425 @@
+"""Semantic structure from module detections (paper: "Inference of semantic structure from
+bounding box detections").
+
+Pipeline (`infer_structure`), each step a pure function:
+
+1. `border_and_overlap_filter`: drop detections touching the image border (incomplete
+   modules) and every pair overlapping by more than 20 % of the smaller box.
+2. `representative_size`: the box at the 75th size percentile (favours the large, near
+   modules), measured along / across the flight direction.
+3. `size_filter`: drop boxes whose along/across extents diverge from the representative one
+   (optionally also from the size expected from the planned distance).
+4. `fit_lines`: sequential RANSAC on the (undistorted) box centres, residual 20 % of the
+   representative height, deterministic for a seed; then the parallelism check.
+5. `sequence_line`: order each line along the flight direction; spacings normalised by the
+   local box width give the missing detections (holes) and the bench-gap candidates
+   (1 + th) d_med < d < 2 (1 - th) d_med.
+6. `group_rows`: lines whose spacing is about one module height belong to the same row.
+
+Everything is in image pixels; centres are undistorted with the camera model before line
+fitting (straight rows are straight only without lens distortion).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from inspector.camera import CameraModel, undistort_pixels
+from inspector.types import ModuleDetection
+
+
+@dataclass(frozen=True, slots=True)
+class StructureParams:
+    """Thresholds of the structure inference (paper defaults).
+
+    border_margin_px : a detection with a corner closer than this to the border is dropped [px]
+    max_overlap : drop both detections of a pair overlapping by more than this fraction [-]
+    size_percentile : percentile of the representative box [%]
+    size_tol : accepted relative divergence of along/across extents from the representative [-]
+    expected_size_px : optional (along, across) size expected from the planned distance [px]
+    expected_size_tol : accepted relative divergence from expected_size_px [-]
+    ransac_residual : RANSAC residual threshold as a fraction of the representative height [-]
+    ransac_trials : random pair samples per line (all pairs are used when fewer) [-]
+    min_line_modules : smallest number of detections forming a line [-]
+    max_line_angle_deg : a line may deviate this much from the flight direction [deg]
+    parallel_tol_deg : parallelism check against the dominant line direction [deg]
+    gap_th : the paper's th for gap candidates [-]
+    row_group_factor : lines closer than this many box heights form one row [-]
+    seed : RANSAC seed (deterministic output)
+    """
+
+    border_margin_px: float = 1.0
+    max_overlap: float = 0.2
+    size_percentile: float = 75.0
+    size_tol: float = 0.4
+    expected_size_px: tuple[float, float] | None = None
+    expected_size_tol: float = 0.5
+    ransac_residual: float = 0.2
+    ransac_trials: int = 400
+    min_line_modules: int = 3
+    max_line_angle_deg: float = 20.0
+    parallel_tol_deg: float = 5.0
+    gap_th: float = 0.1
+    row_group_factor: float = 1.25
+    seed: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Spacing:
+    """The step between consecutive detections i -> i+1 of a line (indices into Line.members).
+
+    ratio : centre distance / mean along-line width of the two boxes [-]
+    ratio_med : ratio / median ratio of the line (the paper's d_ij / d_med) [-]
+    kind : "joint" (one pitch), "gap" (a bench-gap candidate: (1+th) < ratio_med < 2(1-th)),
+           or "wide" (>= 2(1-th): missing detections, or a bench gap wider than a module)
+    holes : missing detections under the missing-module hypothesis [-]
+    """
+
+    i: int
+    ratio: float
+    ratio_med: float
+    kind: str
+    holes: int
+
+
+@dataclass(frozen=True, slots=True)
+class Line:
+    """Detections on one fitted line, ordered along the flight direction.
+
+    members : indices into Structure.detections, in flight order
+    positions : sequence position of each member (holes from missing detections skipped)
+    t_px : along-line coordinate of each member's undistorted centre [px]
+    point_px, direction : the fitted line (undistorted px; unit direction along the flight)
+    offset_px : signed perpendicular coordinate of the line (along the image "down" normal) [px]
+    spacings : one Spacing per consecutive member pair
+    """
+
+    members: tuple[int, ...]
+    positions: tuple[int, ...]
+    t_px: np.ndarray
+    point_px: np.ndarray
+    direction: np.ndarray
+    offset_px: float
+    spacings: tuple[Spacing, ...]
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+
+@dataclass(frozen=True, slots=True)
+class GapCandidate:
+    """A spacing of a line that may be a bench gap (to be confirmed by `anchors`)."""
+
+    line: int
+    a: int  # index into Line.members of the module before the gap (flight order)
+    b: int  # index of the module after
+    ratio_med: float
+    wide: bool  # spacing >= 2(1-th) d_med (could also be missing detections)
+
+
+@dataclass(frozen=True, slots=True)
+class Structure:
+    """The semantic structure of one frame.
+
+    detections : the detections that survived the filters (Line.members index these)
+    centers_u_px : (N, 2) their undistorted centres [px]
+    extents_px : (N, 2) their (along, across) extents w.r.t. the flight direction [px]
+    raw : every input detection (anchors use it to see border-cut modules)
+    lines : fitted lines, ordered top -> bottom in the image (by offset_px)
+    rows : groups of line indices belonging to one physical row (top -> bottom)
+    gap_candidates : spacings that may be bench gaps
+    rep_size_px : representative (along, across) size [px]
+    flight_dir_px : unit image direction of the flight used for ordering
+    dropped : reason -> count of removed detections
+    """
+
+    detections: tuple[ModuleDetection, ...]
+    centers_u_px: np.ndarray
+    extents_px: np.ndarray
+    raw: tuple[ModuleDetection, ...]
+    lines: tuple[Line, ...]
+    rows: tuple[tuple[int, ...], ...]
+    gap_candidates: tuple[GapCandidate, ...]
+    rep_size_px: tuple[float, float]
+    flight_dir_px: np.ndarray
+    dropped: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- filters
+
+
+def border_and_overlap_filter(dets: Sequence[ModuleDetection], width: int, height: int,
+                              margin_px: float = 1.0, max_overlap: float = 0.2) -> tuple[np.ndarray, dict]:
+    """Indices of detections fully inside the image that overlap no other by > max_overlap.
+
+    Overlap of a pair = intersection area / area of the smaller box (so a small false box inside
+    a module is caught too). Both boxes of an overlapping pair are discarded, as in the paper.
+    """
+    import cv2
+
+    n = len(dets)
+    if n == 0:
+        return np.zeros(0, int), {"border": 0, "overlap": 0}
+    corners = np.array([d.corners_px for d in dets], float).reshape(n, 4, 2)
+    inside = ((corners[..., 0] >= margin_px) & (corners[..., 0] <= width - 1 - margin_px)
+              & (corners[..., 1] >= margin_px) & (corners[..., 1] <= height - 1 - margin_px)).all(axis=1)
+    idx = np.flatnonzero(inside)
+    areas = np.array([abs(cv2.contourArea(corners[i].astype(np.float32))) for i in idx])
+    centres = corners[idx].mean(axis=1)
+    radius = np.linalg.norm(corners[idx] - centres[:, None], axis=2).max(axis=1)
+    bad = np.zeros(len(idx), bool)
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    close = np.argwhere(np.triu(dist < (radius[:, None] + radius[None]), 1))
+    for a, b in close:
+        inter, _ = cv2.intersectConvexConvex(corners[idx[a]].astype(np.float32), corners[idx[b]].astype(np.float32))
+        small = min(areas[a], areas[b])
+        if small <= 0 or inter / small > max_overlap:
+            bad[a] = bad[b] = True
+    keep = idx[~bad]
+    return keep, {"border": int(n - len(idx)), "overlap": int(bad.sum())}
+
+
+def extents_along(corners_px: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """(N, 2) extents of quads (N, 4, 2) along `direction` and across it [px]."""
+    d = np.asarray(direction, float)
+    nrm = np.array([-d[1], d[0]])
+    c = np.asarray(corners_px, float)
+    return np.stack([np.ptp(c @ d, axis=1), np.ptp(c @ nrm, axis=1)], axis=1)
+
+
+def representative_size(extents_px: np.ndarray, percentile: float = 75.0) -> tuple[float, float]:
+    """The (along, across) size of the box at the given percentile of box area [px]."""
+    if len(extents_px) == 0:
+        return 0.0, 0.0
+    area = extents_px[:, 0] * extents_px[:, 1]
+    k = int(np.argsort(area)[min(len(area) - 1, int(round(percentile / 100.0 * (len(area) - 1))))])
+    return float(extents_px[k, 0]), float(extents_px[k, 1])
+
+
+def size_filter(extents_px: np.ndarray, rep: tuple[float, float], tol: float,
+                expected: tuple[float, float] | None = None, expected_tol: float = 0.5) -> np.ndarray:
+    """Boolean mask: extents within `tol` (relative) of the representative, and of `expected` if given."""
+    e = np.asarray(extents_px, float)
+    r = np.asarray(rep, float)
+    ok = (np.abs(e - r) <= tol * r).all(axis=1)
+    if expected is not None:
+        x = np.asarray(expected, float)
+        ok &= (np.abs(e - x) <= expected_tol * x).all(axis=1)
+    return ok
+
+
+# --------------------------------------------------------------------------- lines
+
+
+def _tls_line(pts: np.ndarray, direction_hint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares line through points: (point, unit direction oriented like the hint)."""
+    c = pts.mean(axis=0)
+    if len(pts) < 2:
+        return c, direction_hint
+    _, _, vt = np.linalg.svd(pts - c)
+    d = vt[0]
+    if d @ direction_hint < 0:
+        d = -d
+    return c, d
+
+
+def fit_lines(centers_px: np.ndarray, residual_px: float, flight_dir_px: np.ndarray, min_points: int = 3,
+              max_angle_deg: float = 20.0, trials: int = 400, seed: int = 0) -> list[np.ndarray]:
+    """Sequential RANSAC: repeatedly fit the line with most inliers (distance < residual_px).
+
+    Candidate lines come from pairs of centres (all pairs when few, else `trials` random pairs
+    from a seeded generator) whose direction is within max_angle_deg of the flight direction.
+    Each accepted line is refined by total least squares on its inliers. Returns inlier index
+    arrays, one per line; a point belongs to at most one line.
+    """
+    pts = np.asarray(centers_px, float)
+    fd = np.asarray(flight_dir_px, float) / np.linalg.norm(flight_dir_px)
+    remaining = np.arange(len(pts))
+    rng = np.random.default_rng(seed)
+    cos_max = np.cos(np.radians(max_angle_deg))
+    lines = []
+    while len(remaining) >= min_points:
+        p = pts[remaining]
+        m = len(p)
+        if m * (m - 1) // 2 <= trials:
+            ia, ib = np.triu_indices(m, 1)
+        else:
+            ia = rng.integers(0, m, trials)
+            ib = rng.integers(0, m, trials)
+            ok = ia != ib
+            ia, ib = ia[ok], ib[ok]
+        v = p[ib] - p[ia]
+        nv = np.linalg.norm(v, axis=1)
+        ok = nv > 1e-6
+        ia, ib, v, nv = ia[ok], ib[ok], v[ok], nv[ok]
+        u = v / nv[:, None]
+        ok = np.abs(u @ fd) >= cos_max
+        ia, u = ia[ok], u[ok]
+        if len(ia) == 0:
+            break
+        nrm = np.stack([-u[:, 1], u[:, 0]], axis=1)
+        dist = np.abs(nrm @ p.T - np.einsum("kj,kj->k", nrm, p[ia])[:, None])  # (K, m)
+        inl = dist < residual_px
+        score = inl.sum(axis=1) - 1e-3 * np.where(inl, dist, 0).sum(axis=1) / residual_px
+        best = int(np.argmax(score))
+        members = np.flatnonzero(inl[best])
+        if len(members) < min_points:
+            break
+        # refine (two rounds of TLS + re-selection)
+        for _ in range(2):
+            c, d = _tls_line(p[members], fd)
+            n2 = np.array([-d[1], d[0]])
+            members_new = np.flatnonzero(np.abs((p - c) @ n2) < residual_px)
+            if len(members_new) < min_points:
+                break
+            members = members_new
+        c, d = _tls_line(p[members], fd)
+        if abs(d @ fd) < cos_max:
+            # the refined line is too steep: drop the seed points' claim and stop trying this set
+            remaining = np.delete(remaining, members[:1])
+            continue
+        lines.append(remaining[members])
+        remaining = np.delete(remaining, members)
+    return lines
+
+
+def sequence_line(t_px: np.ndarray, width_px: np.ndarray, th: float = 0.1) -> tuple[tuple[int, ...], tuple[Spacing, ...]]:
+    """Sequence positions from the spacing of ordered centres along a line.
+
+    The spacing d_ij of neighbours is normalised by the mean along-line width of the two boxes
+    (perspective-invariant: one module pitch has ratio ~1.02 wherever it is in the image), then
+    by the median over the line (the paper's d_med). A step with ratio_med >= 2(1-th) leaves
+    round(ratio_med) - 1 holes (missed detections); (1+th) < ratio_med < 2(1-th) is a gap
+    candidate; anything else is an inter-module joint.
+    """
+    t = np.asarray(t_px, float)
+    w = np.asarray(width_px, float)
+    if len(t) < 2:
+        return tuple(range(len(t))), ()
+    d = np.diff(t)
+    ratio = d / np.maximum(0.5 * (w[:-1] + w[1:]), 1e-6)
+    med = float(np.median(ratio))
+    # the median is robust unless most steps are long; a pitch is never below ~1 box width
+    base = med if med < 2 * (1 - th) * max(1.0, float(np.min(ratio))) else float(np.min(ratio))
+    base = max(base, 1e-6)
+    rel = ratio / base
+    pos = [0]
+    sp = []
+    for i, (r, q) in enumerate(zip(ratio, rel)):
+        if q >= 2 * (1 - th):
+            holes = max(1, int(round(q)) - 1)
+            kind = "wide"
+        elif q > 1 + th:
+            holes, kind = 0, "gap"
+        else:
+            holes, kind = 0, "joint"
+        sp.append(Spacing(i, float(r), float(q), kind, holes))
+        pos.append(pos[-1] + 1 + holes)
+    return tuple(pos), tuple(sp)
+
+
+def group_rows(offsets_px: Sequence[float], heights_px: Sequence[float], factor: float = 1.25) -> list[tuple[int, ...]]:
+    """Group lines into rows (top -> bottom).
+
+    Consecutive lines belong to one row when their perpendicular distance is below `factor`
+    times the mean across-line height of their boxes: lines of one bench are one module
+    height (+ a joint) apart, rows are separated by ground.
+    """
+    off = np.asarray(offsets_px, float)
+    hh = np.asarray(heights_px, float)
+    order = np.argsort(off)
+    groups: list[list[int]] = []
+    for k in order:
+        if groups:
+            last = groups[-1][-1]
+            if off[k] - off[last] <= factor * 0.5 * (hh[k] + hh[last]):
+                groups[-1].append(int(k))
+                continue
+        groups.append([int(k)])
+    return [tuple(g) for g in groups]
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
+                    flight_dir_px: Sequence[float] = (1.0, 0.0),
+                    params: StructureParams = StructureParams()) -> Structure:
+    """Filter detections, fit lines, order them along the flight and find holes and gap candidates.
+
+    Parameters
+    ----------
+    detections : one frame's module detections (distorted pixels)
+    cam : intrinsics, for the border test and undistortion of the centres
+    flight_dir_px : image direction in which the camera sweeps along the row (sequence order);
+        (1, 0) = modules move from right to left, so positions increase to the right [-]
+    params : thresholds (paper defaults)
+    """
+    raw = tuple(detections)
+    fd = np.asarray(flight_dir_px, float)
+    if fd.shape != (2,) or not np.isfinite(fd).all() or np.linalg.norm(fd) < 1e-9:
+        raise ValueError(f"flight_dir_px = {flight_dir_px!r} must be a non-zero 2-vector")
+    fd = fd / np.linalg.norm(fd)
+    keep, dropped = border_and_overlap_filter(raw, cam.width, cam.height, params.border_margin_px, params.max_overlap)
+    corners = np.array([raw[i].corners_px for i in keep], float).reshape(-1, 4, 2)
+    ext = extents_along(corners, fd) if len(keep) else np.zeros((0, 2))
+    rep = representative_size(ext, params.size_percentile)
+    ok = size_filter(ext, rep, params.size_tol, params.expected_size_px, params.expected_size_tol) if len(keep) else np.zeros(0, bool)
+    dropped["size"] = int((~ok).sum())
+    keep, corners, ext = keep[ok], corners[ok], ext[ok]
+    dets = tuple(raw[i] for i in keep)
+    if len(dets):
+        rep = representative_size(ext, params.size_percentile)
+        centres = np.array([d.center_px for d in dets], float)
+        centres_u = undistort_pixels(cam, centres)
+    else:
+        centres_u = np.zeros((0, 2))
+    empty = Structure(dets, centres_u, ext, raw, (), (), (), rep, fd, dropped)
+    if len(dets) < params.min_line_modules:
+        dropped["no_line"] = len(dets)
+        return empty
+    groups = fit_lines(centres_u, params.ransac_residual * rep[1], fd, params.min_line_modules,
+                       params.max_line_angle_deg, params.ransac_trials, params.seed)
+    if not groups:
+        dropped["no_line"] = len(dets)
+        return empty
+    # parallelism check against the dominant (most populated, length-weighted) direction
+    dirs = []
+    for g in groups:
+        _, d = _tls_line(centres_u[g], fd)
+        dirs.append(d)
+    dirs = np.array(dirs)
+    wts = np.array([len(g) for g in groups], float)
+    ang = np.arctan2(dirs[:, 1], dirs[:, 0])
+    ref = float(np.arctan2((np.sin(ang) * wts).sum(), (np.cos(ang) * wts).sum()))
+    dev = np.degrees(np.abs((ang - ref + np.pi) % (2 * np.pi) - np.pi))
+    parallel = dev <= params.parallel_tol_deg
+    dropped["not_parallel"] = int(sum(len(g) for g, p in zip(groups, parallel) if not p))
+    groups = [g for g, p in zip(groups, parallel) if p]
+    down = np.array([-np.sin(ref), np.cos(ref)])  # image normal pointing "down" for a rightward line
+    if down[1] < 0:
+        down = -down
+    built = []
+    for g in groups:
+        c, d = _tls_line(centres_u[g], fd)
+        t = (centres_u[g] - c) @ d
+        o = np.argsort(t)
+        members = tuple(int(x) for x in np.asarray(g)[o])
+        t_sorted = t[o]
+        positions, spacings = sequence_line(t_sorted, ext[list(members), 0], params.gap_th)
+        built.append((float(c @ down), members, positions, t_sorted, c, d, spacings))
+    built.sort(key=lambda b: b[0])
+    lines = tuple(Line(m, p, t, c, d, off, sp) for off, m, p, t, c, d, sp in built)
+    heights = [float(np.median(ext[list(ln.members), 1])) for ln in lines]
+    rows = tuple(group_rows([ln.offset_px for ln in lines], heights, params.row_group_factor))
+    cands = []
+    for li, ln in enumerate(lines):
+        for s in ln.spacings:
+            if s.kind in ("gap", "wide"):
+                cands.append(GapCandidate(li, s.i, s.i + 1, s.ratio_med, s.kind == "wide"))
+    used = set(m for ln in lines for m in ln.members)
+    dropped["off_line"] = int(len(dets) - len(used))
+    return Structure(dets, centres_u, ext, raw, lines, rows, tuple(cands), rep, fd, dropped)
