@@ -134,3 +134,21 @@ def test_so3_log_exp_round_trip_including_near_pi():
         w = th * axis
         r = so3_exp(w)
         assert np.allclose(so3_exp(so3_log(r)), r, atol=1e-6)
+
+
+def test_outlier_rejection_survives_wrong_associations():
+    plant, cam = two_row_plant(terrain_m=0.5), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=25.0)
+    idx = visible(plant, cam, pose_true, row=0)
+    world = plant.centers_m[idx]
+    px, _ = project_points(cam, pose_true, world)
+    rng = np.random.default_rng(4)
+    px = px + rng.normal(0.0, 0.5, px.shape)
+    bad = rng.choice(len(px), size=3, replace=False)
+    px[bad] += np.array([60.0, 0.0])  # off by about one module column
+    plain = estimate_pose(px, world, cam)
+    robust = estimate_pose(px, world, cam, reject_outliers=True)
+    assert robust.ok and not robust.inliers[bad].any() and robust.inliers.sum() == len(px) - 3
+    assert np.linalg.norm(robust.pose.position_m - pose_true.position_m) < 0.1
+    assert robust.eps_r_px < 1.0 < plain.eps_r_px
+    assert robust.n_points == len(px) - 3 and robust.residuals_px.shape == (len(px),)

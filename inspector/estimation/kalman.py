@@ -173,8 +173,8 @@ class PaperKalmanParams:
     lock_with_full_weight: bool = True
 
     def __post_init__(self) -> None:
-        if not (0 < self.sigma <= 0.5):
-            raise ValueError(f"sigma = {self.sigma} must be in (0, 0.5] (2 sigma is a gain <= 1)")
+        if not (0 < self.sigma <= 1.0):
+            raise ValueError(f"sigma = {self.sigma} must be in (0, 1] (gains above 1 are clipped to 1)")
         if self.th_r_factor <= 0 or self.th_d_m <= 0:
             raise ValueError("th_r_factor and th_d_m must be > 0")
         if self.th_r_px is not None and self.th_r_px <= 0:
@@ -184,12 +184,16 @@ class PaperKalmanParams:
 
 
 def paper_pnp_weight(eps_r_px: float, eps_d_m: float, th_r_px: float, th_d_m: float, sigma: float) -> float:
-    """The paper's w_PnP: 0 beyond a threshold, else min(th_r / eps_r * sigma, 2 sigma)."""
+    """The paper's w_PnP: 0 beyond a threshold, else min(th_r / eps_r * sigma, 2 sigma).
+
+    A gain above 1 would overshoot the measurement, so for sigma > 0.5 (outside the paper) the
+    weight is also clipped to 1.
+    """
     if not np.isfinite(eps_r_px) or eps_r_px > th_r_px or eps_d_m > th_d_m:
         return 0.0
     if eps_r_px <= 0.0:
-        return 2.0 * sigma
-    return float(min(th_r_px / eps_r_px * sigma, 2.0 * sigma))
+        return min(2.0 * sigma, 1.0)
+    return float(min(th_r_px / eps_r_px * sigma, 2.0 * sigma, 1.0))
 
 
 class PaperKalman:

@@ -45,12 +45,13 @@ class PnPResult:
     Attributes
     ----------
     pose : T_world_from_cam (camera centre C = -R^T t), None when not ok
-    eps_r_px : RMS reprojection error over all points [px] (inf when not ok)
+    eps_r_px : RMS reprojection error over the points used (the inliers) [px] (inf when not ok)
     n_points : number of 2D-3D correspondences used
     ok : True when a pose was estimated
     reason : "" when ok, else why not ("too few points", "collinear", ...)
     method : solver that produced the pose ("epnp", "ippe", "+lm", "+vvs" suffixes)
-    residuals_px : (N,) per-point reprojection error [px] or None
+    residuals_px : (N,) per-point reprojection error [px] or None (all input points)
+    inliers : (N,) bool, the points used for the pose (all True without outlier rejection)
     cov : (6, 6) covariance of [rotation perturbation in world frame (rad), position (m)]
         or None; the rotation perturbation d acts as R = exp([d]x) R_hat
     """
@@ -63,6 +64,7 @@ class PnPResult:
     method: str = ""
     residuals_px: np.ndarray | None = None
     cov: np.ndarray | None = None
+    inliers: np.ndarray | None = None
 
     @property
     def position_cov_m2(self) -> np.ndarray | None:
@@ -157,7 +159,8 @@ def _solve(flag_name: str, world: np.ndarray, img: np.ndarray, cam: CameraModel)
 
 
 def estimate_pose(image_px: np.ndarray, world_m: np.ndarray, cam: CameraModel, *, refine: bool | str = False,
-                  min_points: int = 4, min_sigma_px: float = 0.5, with_covariance: bool = True) -> PnPResult:
+                  min_points: int = 4, min_sigma_px: float = 0.5, with_covariance: bool = True,
+                  reject_outliers: bool = False, outlier_px: float = 8.0, max_rounds: int = 3) -> PnPResult:
     """EPnP pose of the camera from 2D-3D correspondences.
 
     Parameters
@@ -171,19 +174,48 @@ def estimate_pose(image_px: np.ndarray, world_m: np.ndarray, cam: CameraModel, *
     min_points : refuse below this many points (EPnP needs 4)
     min_sigma_px : floor of the per-coordinate pixel noise used for the covariance [px]
     with_covariance : compute `cov` (costs 12 projections of the N points)
+    reject_outliers : drop points whose residual exceeds max(outlier_px, 3 * 1.4826 * MAD of
+        the residuals) and solve again (at most `max_rounds` times). Wrong associations
+        (e.g. a module of the neighbouring row) are gross outliers that EPnP does not survive.
+    outlier_px : smallest residual treated as an outlier [px]
 
     Returns
     -------
     PnPResult with the pose T_world_from_cam, the RMS reprojection error eps_r [px], the point
     count and, when not ok, the reason.
     """
-    import cv2
-
     img = np.asarray(image_px, np.float64).reshape(-1, 2)
     world = np.asarray(world_m, np.float64).reshape(-1, 3)
     n = img.shape[0]
     if world.shape[0] != n:
         raise ValueError(f"estimate_pose: {n} image points but {world.shape[0]} world points")
+    keep = np.ones(n, bool)
+    res = _estimate(img, world, cam, refine, min_points, min_sigma_px, with_covariance and not reject_outliers)
+    if reject_outliers:
+        for _ in range(max_rounds):
+            if not res.ok:
+                break
+            all_res = reprojection_residuals_px(cam, res.pose, img, world)
+            med = float(np.median(all_res[keep]))
+            mad = float(np.median(np.abs(all_res[keep] - med)))
+            new_keep = all_res <= max(outlier_px, med + 3.0 * 1.4826 * mad)
+            if np.array_equal(new_keep, keep):
+                break
+            keep = new_keep
+            res = _estimate(img[keep], world[keep], cam, refine, min_points, min_sigma_px, False)
+        if res.ok and with_covariance:
+            cov = pose_covariance(cam, res.pose, world[keep], max(res.eps_r_px * np.sqrt(res.n_points / max(2 * res.n_points - 6, 1)), min_sigma_px))
+            res = PnPResult(res.pose, res.eps_r_px, res.n_points, True, "", res.method, res.residuals_px, cov)
+    full_res = None if res.pose is None else reprojection_residuals_px(cam, res.pose, img, world)
+    return PnPResult(res.pose, res.eps_r_px, res.n_points, res.ok, res.reason, res.method,
+                     full_res if full_res is not None else res.residuals_px, res.cov, keep)
+
+
+def _estimate(img: np.ndarray, world: np.ndarray, cam: CameraModel, refine, min_points: int, min_sigma_px: float,
+              with_covariance: bool) -> PnPResult:
+    import cv2
+
+    n = img.shape[0]
     if n < max(4, min_points):
         return _fail(n, f"too few points ({n} < {max(4, min_points)})")
     if not (np.all(np.isfinite(img)) and np.all(np.isfinite(world))):
