@@ -476,7 +476,7 @@ class PlannerSection:
                                           "0 = off (600 is usual for thermography)", min=0.0, max=1500.0)
     min_height_m: float = opt(5.0, "minimum camera height above the modules' terrain [m]", min=0.0)
     max_height_m: float = opt(120.0, "maximum height above take-off [m]", gt=0.0)
-    max_speed_m_s: float = opt(2.0, "maximum speed along a row [m/s]", gt=0.0, max=20.0)
+    max_speed_m_s: float = opt(1.5, "maximum speed along a row [m/s]", gt=0.0, max=20.0)
     transit_speed_m_s: float = opt(5.0, "speed between rows and to the anchors [m/s]", gt=0.0, max=20.0)
     max_move_per_frame_m: float = opt(0.33, "maximum motion between processed frames [m] (paper: 1/3 module)",
                                       gt=0.0)
