@@ -108,7 +108,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = "-v" in argv or "--verbose" in argv
     try:
-        parser = build_parser(_chosen_command(argv))
+        chosen = _chosen_command(argv)
+        if chosen is not None and not command_available(chosen):
+            return _unavailable(chosen)(argparse.Namespace())
+        parser = build_parser(chosen)
         try:
             args = parser.parse_args(argv)
         except SystemExit as e:  # --help, --version, or a usage error (argparse printed it)
