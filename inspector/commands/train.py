@@ -1,0 +1,73 @@
+"""`inspector train unet|preseg|yolo --data DIR --out weights/ [--epochs N] [--seed S]`.
+
+Trains a detector network from scratch on a training folder (``inspector dataset make train``
+or user-annotated images in the same format, see :mod:`inspector.train.data`), exports ONNX
+into ``--out``, validates it through the runtime detector and writes/updates
+``--out/manifest.toml`` (file, sha256, input size, command, seed, data, epochs, metrics).
+
+Needs the `train` extra (CPU torch: ``pip install torch==2.13.0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import shlex
+import sys
+from pathlib import Path
+
+from inspector.errors import InspectorError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("kind", choices=["unet", "preseg", "yolo"], help="which network")
+    parser.add_argument("--data", type=Path, help="training folder (images/, masks/, rows/, index.csv)")
+    parser.add_argument("--out", type=Path, default=Path("weights"), help="output folder (manifest.toml there)")
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine may be shared)")
+    parser.add_argument("--max-images", type=int, default=None, help="use at most this many images")
+    parser.add_argument("--data-note", default="", help="free text describing the data for the manifest")
+    parser.add_argument("--synthetic", type=int, default=0,
+                        help="no --data: draw this many cv2 scenes first (development only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if importlib.util.find_spec("torch") is None:
+        raise InspectorError("inspector train needs the `train` extra: pip install torch==2.13.0 "
+                             "(CPU wheel; never an unpinned torch)")
+    if args.kind == "yolo":
+        raise InspectorError(
+            "inspector train yolo is not implemented: YOLOv8n-seg training needs Ultralytics "
+            "(AGPL; `pip install --no-deps ultralytics` after CPU torch) and many CPU hours from "
+            "scratch; the runtime accepts any Ultralytics-exported YOLOv8-seg ONNX via "
+            "weights/manifest.toml (see weights/MODEL_CARD.md)")
+    if args.epochs < 1 or args.batch < 1 or args.threads < 1:
+        raise InspectorError(f"--epochs {args.epochs}, --batch {args.batch}, --threads {args.threads} must be >= 1")
+    data = args.data
+    if data is None:
+        if args.synthetic <= 0:
+            raise InspectorError("give --data DIR (or --synthetic N for a cv2-drawn development set)")
+        from inspector.train.synthetic import make_synthetic_set
+
+        data = make_synthetic_set(args.out / f"_synthetic_{args.seed}", args.synthetic, seed=args.seed)
+    if not Path(data).is_dir():
+        raise InspectorError(f"--data {data}: not a folder")
+
+    from inspector.train.card import write_model_card, write_manifest
+    from inspector.train.loop import TrainConfig, train_segmenter
+
+    cfg = TrainConfig(kind=args.kind, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
+                      threads=args.threads, max_images=args.max_images)
+    command = "inspector " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["train"] \
+        else f"inspector train {args.kind} --data {data} --out {args.out} --epochs {args.epochs} --seed {args.seed}"
+    result = train_segmenter(data, args.out, cfg, command)
+    note = args.data_note or f"{data}"
+    write_manifest(args.out, result, note)
+    write_model_card(args.out)
+    m = result["metrics"]
+    print(f"wrote {result['onnx']} and {args.out / 'manifest.toml'}: "
+          + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in m.items()))
+    return 0
