@@ -1,0 +1,547 @@
+"""A fast, geometrically exact renderer of the TRUE plant (BGR uint8 frames + truth).
+
+How it works (per frame):
+
+1. Everything is drawn into an ideal pinhole *canvas* (same focal length as the camera, large
+   enough to hold the undistorted footprint of every image pixel).
+2. Ground: a tileable texture on the plane ``z = ground_z_m`` warped by one homography at half
+   resolution (wrap-around tiling), darkened inside the shadows the benches cast along the sun
+   direction, then upscaled; sky above the horizon.
+3. Benches, far to near (painter's order handles occlusion): each bench is its own tilted plane.
+   It is split into chunks of a few module columns; each chunk's pre-rendered texture (cells,
+   busbars, bright aluminium frames, dark inter-module gaps; a mip level chosen from the chunk's
+   depth) is warped by the exact plane-to-canvas homography into the chunk's bounding box.
+4. Sun glare: a blob around the direction of the specular reflection -r, r = 2(n.s)n - s, added
+   on module pixels only.
+5. Lens distortion: ``cv2.remap`` with maps precomputed once (distorted pixel -> canvas pixel by
+   iterative undistortion), so projected corners (``inspector.camera.project_points``) coincide
+   with the rendered edges.
+6. Optional motion blur, then exposure and vignetting in one multiply, then sensor noise from a
+   precomputed tile at a per-frame offset (seeded by the renderer seed and ``t_s``).
+
+Truth (``render_truth``): modules fully inside the image (all 4 distorted corners inside, in
+front of the camera) and not occluded (a 5x5 grid of points inset 3 % inside the module all see
+the module's own bench in the painter-ordered bench mask); visible bench gaps (centre inside the
+image and every module of both facing end columns visible); optional instance-id and row-area
+masks (distorted like the image).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from inspector.camera import CameraModel, distort_normalized, inside_image, project_points
+from inspector.types import Pose
+
+from sitl import textures as tx
+from sitl.world import World
+
+_NEAR_M = 0.3
+_CHUNK_COLS = 6
+_BASE_TEXEL_M = 0.004
+_N_LEVELS = 6
+_NOISE_PAD = 64
+
+
+@dataclass(frozen=True, slots=True)
+class GapTruth:
+    """One visible bench gap: its centre in distorted image pixels (DESIGN.md gaps.csv)."""
+
+    row: int
+    bench_a: int
+    bench_b: int
+    u_px: float
+    v_px: float
+
+
+@dataclass(frozen=True, slots=True)
+class RenderTruth:
+    """What a frame shows, for evaluation and training.
+
+    visible_idx : (K,) truth-plant module indices fully inside and not occluded
+    visible_ids : (K,) their ids
+    visible_corners_px : (K, 4, 2) distorted pixel corners TL, TR, BR, BL
+    gaps : visible bench gaps
+    instance_mask : (H, W) uint16, plant module index + 1 (0 = background) or None
+    row_mask : (H, W) uint8, 255 inside any bench outline (union of module quads and the
+        slits between them; bench gaps excluded) or None
+    """
+
+    visible_idx: np.ndarray
+    visible_ids: tuple[str, ...]
+    visible_corners_px: np.ndarray
+    gaps: tuple[GapTruth, ...]
+    instance_mask: np.ndarray | None = None
+    row_mask: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Chunk:
+    """A few module columns of one bench: a planar textured quad."""
+
+    serial: int  # bench serial (1-based) used in the bench mask
+    origin_m: np.ndarray  # world position of the chunk's texture origin (s=0, t=0)
+    e_s: np.ndarray  # unit vector along the bench
+    e_t: np.ndarray  # unit vector down the slope
+    length_m: float
+    slope_m: float
+    normal: np.ndarray
+    corners_m: np.ndarray  # (4, 3) TL, TR, BR, BL
+    modules: np.ndarray  # plant module indices
+    tex_key: tuple
+    rects: tuple  # ModuleRect in chunk coordinates
+    module_type: str
+    gain_front: float
+    gain_back: float
+
+
+class Renderer:
+    """Renders the TRUE plant of a world through a camera model.
+
+    Parameters
+    ----------
+    world : the synthetic world (truth plant, appearance, lighting)
+    cam : camera model (intrinsics + OpenCV distortion)
+    seed : noise seed (frames are a deterministic function of seed, pose and t_s)
+    noise_sigma : sensor noise standard deviation [DN]
+    vignetting : relative brightness loss at the image corners [-]
+    """
+
+    def __init__(self, world: World, cam: CameraModel, seed: int = 0, noise_sigma: float = 3.0,
+                 vignetting: float = 0.25) -> None:
+        if noise_sigma < 0 or not (0 <= vignetting < 1):
+            raise ValueError(f"noise_sigma = {noise_sigma} must be >= 0 and vignetting = {vignetting} in [0, 1)")
+        self.world = world
+        self.cam = cam
+        self.seed = int(seed)
+        self._setup_canvas()
+        self._setup_chunks()
+        self._tex_cache: dict[tuple, list] = {}
+        gz = world.lighting.gain(np.array([0.0, 0.0, 1.0]))
+        tile = tx.ground_tile(world.appearance.ground_kind, world.appearance.ground_seed, 1024, gz)
+        self._ground_levels = [tile]
+        for _ in range(4):
+            self._ground_levels.append(cv2.pyrDown(self._ground_levels[-1], borderType=cv2.BORDER_WRAP))
+        s = world.lighting.sun
+        self._shadow_factor = world.lighting.ambient / max(gz, 1e-6) if s[2] > 0.02 else 1.0
+        # the mean front normal (for the specular direction)
+        n = world.truth.corners_m
+        normals = np.cross(n[:, 3] - n[:, 0], n[:, 1] - n[:, 0])
+        n_mean = normals.sum(axis=0)
+        self._normal_mean = n_mean / np.linalg.norm(n_mean)
+        r = 2 * float(self._normal_mean @ s) * self._normal_mean - s
+        self._glare_dir = -r / np.linalg.norm(r)  # camera ray direction that sees the sun reflected
+        rng = np.random.default_rng([self.seed, 0x401E])
+        h, w = cam.height, cam.width
+        noise = rng.normal(128.0, noise_sigma, (h + _NOISE_PAD, w + _NOISE_PAD, 3))
+        self._noise = np.clip(np.round(noise), 0, 255).astype(np.uint8)
+        self._noise_sigma = noise_sigma
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - cam.cx) / (0.5 * w)) ** 2 + ((yy - cam.cy) / (0.5 * w)) ** 2
+        r2 /= r2.max()
+        vig = (1.0 - vignetting * r2) * 255.0
+        self._vignette = cv2.merge([np.clip(vig, 0, 255).astype(np.uint8)] * 3)
+
+    # ------------------------------------------------------------------ setup
+    def _setup_canvas(self) -> None:
+        cam = self.cam
+        h, w = cam.height, cam.width
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        pts = np.stack([xx.ravel(), yy.ravel()], axis=1).reshape(-1, 1, 2)
+        if any(cam.dist):
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+            und = cv2.undistortPoints(pts, cam.k, cam.dist_array, None, None, None, crit).reshape(-1, 2)
+            # one Newton-free polish: fixed-point step on the residual of the re-distortion
+            for _ in range(2):
+                res = distort_normalized(cam, und) - np.stack([(pts[:, 0, 0] - cam.cx) / cam.fx,
+                                                              (pts[:, 0, 1] - cam.cy) / cam.fy], axis=1)
+                und = und - res
+        else:
+            und = np.stack([(pts[:, 0, 0] - cam.cx) / cam.fx, (pts[:, 0, 1] - cam.cy) / cam.fy], axis=1)
+        ux = und[:, 0] * cam.fx
+        uy = und[:, 1] * cam.fy
+        margin = 3
+        self._ccx = -ux.min() + margin
+        self._ccy = -uy.min() + margin
+        self._cw = int(np.ceil(ux.max() + self._ccx + margin)) + 1
+        self._ch = int(np.ceil(uy.max() + self._ccy + margin)) + 1
+        self._kc = np.array([[cam.fx, 0.0, self._ccx], [0.0, cam.fy, self._ccy], [0.0, 0.0, 1.0]])
+        mx = (ux + self._ccx).reshape(h, w).astype(np.float32)
+        my = (uy + self._ccy).reshape(h, w).astype(np.float32)
+        self._map_f = (mx, my)
+        self._map1, self._map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        # half-resolution ground canvas intrinsics (pixel centres: x_half = (x + 0.5) / 2 - 0.5)
+        self._gw, self._gh = (self._cw + 1) // 2, (self._ch + 1) // 2
+        self._kg = np.array([[cam.fx / 2, 0.0, (self._ccx + 0.5) / 2 - 0.5],
+                             [0.0, cam.fy / 2, (self._ccy + 0.5) / 2 - 0.5], [0.0, 0.0, 1.0]])
+
+    @property
+    def canvas_size(self) -> tuple[int, int]:
+        """(width, height) of the internal pinhole canvas [px]."""
+        return self._cw, self._ch
+
+    def _setup_chunks(self) -> None:
+        plant = self.world.truth
+        light = self.world.lighting
+        chunks: list[_Chunk] = []
+        for serial, b in enumerate(plant.benches(), start=1):
+            o = b.corners_m[0]
+            e_s = b.corners_m[1] - o
+            e_s /= np.linalg.norm(e_s)
+            e_t = b.corners_m[3] - o
+            e_t -= e_s * (e_t @ e_s)
+            e_t /= np.linalg.norm(e_t)
+            normal = np.cross(e_t, e_s)
+            rel = plant.corners_m[b.module_indices] - o  # (M, 4, 3)
+            s_all, t_all = rel @ e_s, rel @ e_t
+            slope = float(t_all.max())
+            bench_len = float(s_all.max())
+            n_cols = b.n_cols
+            col_left = []
+            for c in range(n_cols):
+                idx = b.grid[:, c]
+                idx = idx[idx >= 0]
+                col_left.append(float(((plant.corners_m[idx] - o) @ e_s).min()))
+            starts = list(range(0, n_cols, _CHUNK_COLS))
+            gain_f = light.gain(normal)
+            gain_b = light.gain(-normal)
+            for k, c0 in enumerate(starts):
+                c1 = min(c0 + _CHUNK_COLS, n_cols)
+                s0 = col_left[c0]
+                s1 = col_left[c1] if c1 < n_cols else bench_len
+                idx = b.grid[:, c0:c1].ravel()
+                idx = idx[idx >= 0]
+                rects = []
+                for i in idx:
+                    cs = (plant.corners_m[i] - o) @ e_s - s0
+                    ct = (plant.corners_m[i] - o) @ e_t
+                    m = plant.modules[i]
+                    rects.append(tx.ModuleRect(round(float(cs.min()), 4), round(float(ct.min()), 4),
+                                               round(float(cs.max()), 4), round(float(ct.max()), 4),
+                                               m.height_m >= m.width_m))
+                corners = np.array([o + e_s * s0, o + e_s * s1, o + e_s * s1 + e_t * slope, o + e_s * s0 + e_t * slope])
+                mtype = plant.modules[idx[0]].type if idx.size else "default"
+                variant = (serial * 7 + k) % 3
+                key = (mtype, round(s1 - s0, 4), round(slope, 4), tuple(rects), variant, round(gain_f, 3))
+                chunks.append(_Chunk(serial, o + e_s * s0, e_s, e_t, s1 - s0, slope, normal, corners, idx,
+                                     key, tuple(rects), mtype, gain_f, gain_b))
+        self._chunks = chunks
+        self._chunk_corners = np.array([c.corners_m for c in chunks])  # (C, 4, 3)
+        self._chunk_centers = self._chunk_corners.mean(axis=1)
+        self._chunk_normals = np.array([c.normal for c in chunks])
+        self._module_chunk = np.full(len(plant), -1, int)
+        for ci, c in enumerate(chunks):
+            self._module_chunk[c.modules] = ci
+
+    # ------------------------------------------------------------------ textures
+    def _texture(self, chunk: _Chunk, front: bool, level: int) -> tuple[np.ndarray, float, float, float, float]:
+        """Mip level of a chunk texture and its affine texel->plane map (a_s, b_s, a_t, b_t)."""
+        key = (chunk.tex_key if front else ("back", round(chunk.length_m, 4), round(chunk.slope_m, 4),
+                                            round(chunk.gain_back, 3)))
+        levels = self._tex_cache.get(key)
+        if levels is None:
+            if front:
+                seed = hash((self.world.appearance.texture_seed, key[4])) & 0x7FFFFFFF
+                base = tx.bench_texture(list(chunk.rects), chunk.length_m, chunk.slope_m, _BASE_TEXEL_M,
+                                        chunk.module_type, chunk.gain_front, seed)
+            else:
+                base = tx.back_texture(chunk.length_m, chunk.slope_m, _BASE_TEXEL_M, chunk.gain_back)
+            levels = [(base, chunk.length_m / (base.shape[1] - 1), 0.0, chunk.slope_m / (base.shape[0] - 1), 0.0)]
+            self._tex_cache[key] = levels
+        while len(levels) <= level:
+            base = levels[0][0]
+            h0, w0 = base.shape[:2]
+            k = 2 ** len(levels)
+            w1, h1 = max(2, int(round((w0 - 1) / k)) + 1), max(2, int(round((h0 - 1) / k)) + 1)
+            img = cv2.resize(base, (w1, h1), interpolation=cv2.INTER_AREA)
+            sx, sy = w0 / w1, h0 / h1
+            t0s, t0t = levels[0][1], levels[0][3]
+            # INTER_AREA: dst centre x <-> src centre (x + 0.5) * scale - 0.5
+            levels.append((img, sx * t0s, (0.5 * sx - 0.5) * t0s, sy * t0t, (0.5 * sy - 0.5) * t0t))
+        return levels[level]
+
+    # ------------------------------------------------------------------ geometry
+    def _canvas_project(self, pose: Pose, pts_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (N, 3) -> pinhole canvas pixels (N, 2) and depth (N,)."""
+        pc = (np.asarray(pts_m, float).reshape(-1, 3) - pose.position_m) @ pose.r_world_from_cam
+        z = pc[:, 2]
+        zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+        u = self._kc[0, 0] * pc[:, 0] / zs + self._kc[0, 2]
+        v = self._kc[1, 1] * pc[:, 1] / zs + self._kc[1, 2]
+        return np.stack([u, v], axis=1), z
+
+    def _visible_chunks(self, pose: Pose) -> tuple[list[int], np.ndarray]:
+        """Chunk indices in painter's order (far to near) that can touch the canvas, and their canvas quads."""
+        px, z = self._canvas_project(pose, self._chunk_corners.reshape(-1, 3))
+        px = px.reshape(-1, 4, 2)
+        z = z.reshape(-1, 4)
+        ok = (z > _NEAR_M).all(axis=1)
+        ok &= (px[..., 0].max(axis=1) >= 0) & (px[..., 0].min(axis=1) <= self._cw - 1)
+        ok &= (px[..., 1].max(axis=1) >= 0) & (px[..., 1].min(axis=1) <= self._ch - 1)
+        idx = np.flatnonzero(ok)
+        d = np.linalg.norm(self._chunk_centers[idx] - pose.position_m, axis=1)
+        order = idx[np.argsort(-d, kind="stable")]
+        return [int(i) for i in order], px
+
+    def _bench_mask(self, pose: Pose, order: list[int], quads_px: np.ndarray) -> np.ndarray:
+        """(canvas H, W) uint16: bench serial of the nearest bench at each canvas pixel (0 = none)."""
+        mask = np.zeros((self._ch, self._cw), np.uint16)
+        for ci in order:
+            cv2.fillConvexPoly(mask, np.round(quads_px[ci] * 16).astype(np.int32), int(self._chunks[ci].serial),
+                               lineType=cv2.LINE_8, shift=4)
+        return mask
+
+    # ------------------------------------------------------------------ drawing
+    def _draw_ground(self, pose: Pose, canvas: np.ndarray) -> None:
+        app, light = self.world.appearance, self.world.lighting
+        r_cw = pose.r_cam_from_world
+        c = pose.position_m
+        g = self.world.ground_z_m
+        height = max(c[2] - g, 0.5)
+        # mip level from the depth at the image centre
+        fwd = pose.r_world_from_cam[:, 2]
+        depth = height / max(-fwd[2], 0.05)
+        footprint_m = 2.0 * depth / self.cam.fx  # half-resolution canvas
+        level = 0
+        while level + 1 < len(self._ground_levels) and app.ground_texel_m * 2 ** (level + 1) <= footprint_m:
+            level += 1
+        tex = self._ground_levels[level]
+        tg = app.ground_texel_m * 2 ** level
+        cols = np.stack([r_cw @ np.array([tg, 0.0, 0.0]), r_cw @ np.array([0.0, -tg, 0.0]),
+                         r_cw @ (np.array([0.0, 0.0, g]) - c)], axis=1)
+        h_g = self._kg @ cols
+        half = cv2.warpPerspective(tex, h_g, (self._gw, self._gh), flags=cv2.INTER_LINEAR | cv2.WARP_FILL_OUTLIERS,
+                                   borderMode=cv2.BORDER_WRAP)
+        # shadows of the benches on the ground (projected along the sun)
+        s = light.sun
+        if s[2] > 0.02 and self._shadow_factor < 0.999:
+            shade = np.full((self._gh, self._gw, 3), 255, np.uint8)
+            corners = self._chunk_corners.reshape(-1, 3)
+            shadow = corners - s[None, :] * ((corners[:, 2] - g) / s[2])[:, None]
+            pc = (shadow - c) @ pose.r_world_from_cam
+            z = pc[:, 2].reshape(-1, 4)
+            u = (self._kg[0, 0] * pc[:, 0] / np.maximum(pc[:, 2], 1e-6) + self._kg[0, 2]).reshape(-1, 4)
+            v = (self._kg[1, 1] * pc[:, 1] / np.maximum(pc[:, 2], 1e-6) + self._kg[1, 2]).reshape(-1, 4)
+            val = int(round(255 * self._shadow_factor))
+            drew = False
+            for i in np.flatnonzero((z > _NEAR_M).all(axis=1)):
+                q = np.stack([u[i], v[i]], axis=1)
+                if q[:, 0].max() < 0 or q[:, 0].min() > self._gw or q[:, 1].max() < 0 or q[:, 1].min() > self._gh:
+                    continue
+                cv2.fillConvexPoly(shade, np.round(q * 16).astype(np.int32), (val, val, val), cv2.LINE_AA, shift=4)
+                drew = True
+            if drew:
+                shade = cv2.blur(shade, (3, 3))
+                half = cv2.multiply(half, shade, scale=1.0 / 255.0)
+        cv2.resize(half, (self._cw, self._ch), dst=canvas, interpolation=cv2.INTER_LINEAR)
+        # sky above (and haze near) the horizon: pixels whose ray does not go down enough
+        up_c = r_cw @ np.array([0.0, 0.0, 1.0])
+        eps = height / 1500.0
+        a, b = up_c[0] / self.cam.fx, up_c[1] / self.cam.fy
+        cc = up_c[2] - a * self._ccx - b * self._ccy + eps  # f(u, v) = a u + b v + cc; sky where f >= 0
+        poly = _clip_halfplane([(0, 0), (self._cw, 0), (self._cw, self._ch), (0, self._ch)], a, b, cc)
+        if len(poly) >= 3:
+            cv2.fillConvexPoly(canvas, np.round(np.array(poly) * 16).astype(np.int32), app.sky_bgr, cv2.LINE_AA, shift=4)
+
+    def _draw_benches(self, pose: Pose, canvas: np.ndarray, order: list[int], quads_px: np.ndarray) -> None:
+        r_cw = pose.r_cam_from_world
+        c = pose.position_m
+        fx = self.cam.fx
+        for ci in order:
+            ch = self._chunks[ci]
+            q = quads_px[ci]
+            x0 = max(int(np.floor(q[:, 0].min())), 0)
+            y0 = max(int(np.floor(q[:, 1].min())), 0)
+            x1 = min(int(np.ceil(q[:, 0].max())) + 1, self._cw)
+            y1 = min(int(np.ceil(q[:, 1].max())) + 1, self._ch)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            front = float(ch.normal @ (c - ch.corners_m.mean(axis=0))) > 0
+            depth_min = float(((ch.corners_m - c) @ pose.r_world_from_cam[:, 2]).min())
+            footprint_m = depth_min / fx
+            level = 0
+            while level + 1 < _N_LEVELS and _BASE_TEXEL_M * 2 ** (level + 1) <= 0.6 * footprint_m:
+                level += 1
+            tex, a_s, b_s, a_t, b_t = self._texture(ch, front, level)
+            origin = ch.origin_m + ch.e_s * b_s + ch.e_t * b_t
+            m = np.stack([r_cw @ (ch.e_s * a_s), r_cw @ (ch.e_t * a_t), r_cw @ (origin - c)], axis=1)
+            h = self._kc @ m
+            h = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ h
+            roi = canvas[y0:y1, x0:x1]
+            cv2.warpPerspective(tex, h, (x1 - x0, y1 - y0), dst=roi, flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_TRANSPARENT)
+
+    def _draw_glare(self, pose: Pose, canvas: np.ndarray, bench_mask: np.ndarray, strength: float) -> None:
+        light = self.world.lighting
+        if strength <= 0 or light.sun[2] <= 0:
+            return
+        g_c = pose.r_cam_from_world @ self._glare_dir
+        if g_c[2] < 0.05:
+            return
+        u_g = self._kc[0, 0] * g_c[0] / g_c[2] + self._kc[0, 2]
+        v_g = self._kc[1, 1] * g_c[1] / g_c[2] + self._kc[1, 2]
+        sig = np.radians(light.glare_sigma_deg)
+        rad_px = self.cam.fx * np.tan(min(4.0 * 3.0 * sig, 1.2)) / g_c[2]
+        x0, x1 = int(max(u_g - rad_px, 0)), int(min(u_g + rad_px, self._cw))
+        y0, y1 = int(max(v_g - rad_px, 0)), int(min(v_g + rad_px, self._ch))
+        if x1 <= x0 or y1 <= y0:
+            return
+        ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+        dx = (xs - self._kc[0, 2]) / self._kc[0, 0]
+        dy = (ys - self._kc[1, 2]) / self._kc[1, 1]
+        cosang = (dx * g_c[0] + dy * g_c[1] + g_c[2]) / np.sqrt(dx * dx + dy * dy + 1.0)
+        ang2 = 2.0 * (1.0 - np.clip(cosang, -1, 1))  # ~ angle^2 for small angles
+        glare = strength * (np.exp(-ang2 / (2 * sig * sig)) + 0.3 * np.exp(-ang2 / (2 * (3 * sig) ** 2)))
+        glare *= bench_mask[y0:y1, x0:x1] > 0
+        roi = canvas[y0:y1, x0:x1]
+        roi[:] = np.clip(roi.astype(np.float32) + glare[..., None], 0, 255).astype(np.uint8)
+
+    # ------------------------------------------------------------------ public API
+    def render(self, pose: Pose, *, t_s: float = 0.0, exposure: float = 1.0,
+               motion_blur_px: tuple[float, float] = (0.0, 0.0), noise: bool = True,
+               glare: bool = True) -> np.ndarray:
+        """Render the TRUE plant seen from `pose` (T_world_from_cam, truth frame).
+
+        Parameters
+        ----------
+        pose : camera pose in the truth world frame
+        t_s : frame time [s] (selects the noise pattern; same seed + pose + t_s = same frame)
+        exposure : exposure multiplier on top of the world's lighting exposure [-]
+        motion_blur_px : blur extent (dx, dy) in image pixels during the exposure [px]
+        noise : add sensor noise
+        glare : draw the sun reflection
+
+        Returns
+        -------
+        (H, W, 3) BGR uint8 image (distorted, like the real camera)
+        """
+        img, _ = self._render(pose, t_s, exposure, motion_blur_px, noise, glare, truth=False)
+        return img
+
+    def render_with_truth(self, pose: Pose, *, t_s: float = 0.0, exposure: float = 1.0,
+                          motion_blur_px: tuple[float, float] = (0.0, 0.0), noise: bool = True, glare: bool = True,
+                          masks: bool = False) -> tuple[np.ndarray, RenderTruth]:
+        """`render` and `render_truth` in one pass (shares the geometry work)."""
+        img, mask_data = self._render(pose, t_s, exposure, motion_blur_px, noise, glare, truth=True)
+        order, quads, bench_mask = mask_data
+        return img, self._truth(pose, order, quads, bench_mask, masks)
+
+    def render_truth(self, pose: Pose, masks: bool = False) -> RenderTruth:
+        """Visible modules and bench gaps (DESIGN.md visible.csv / gaps.csv) and optional masks."""
+        order, quads = self._visible_chunks(pose)
+        bench_mask = self._bench_mask(pose, order, quads)
+        return self._truth(pose, order, quads, bench_mask, masks)
+
+    def _render(self, pose, t_s, exposure, motion_blur_px, noise, glare, truth):
+        if not (exposure > 0):
+            raise ValueError(f"exposure = {exposure} must be > 0")
+        canvas = np.empty((self._ch, self._cw, 3), np.uint8)
+        self._draw_ground(pose, canvas)
+        order, quads = self._visible_chunks(pose)
+        self._draw_benches(pose, canvas, order, quads)
+        bench_mask = None
+        if truth or glare:
+            bench_mask = self._bench_mask(pose, order, quads)
+        if glare:
+            self._draw_glare(pose, canvas, bench_mask, self.world.lighting.glare_strength)
+        img = cv2.remap(canvas, self._map1, self._map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        bx, by = float(motion_blur_px[0]), float(motion_blur_px[1])
+        if np.hypot(bx, by) >= 1.0:
+            img = cv2.filter2D(img, -1, _line_kernel(bx, by), borderType=cv2.BORDER_REFLECT)
+        gain = exposure * self.world.lighting.exposure
+        img = cv2.multiply(img, self._vignette, scale=gain / 255.0)
+        if noise and self._noise_sigma > 0:
+            rng = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0xFFFFFFFFFFFF])
+            ox, oy = rng.integers(0, _NOISE_PAD, 2)
+            h, w = self.cam.height, self.cam.width
+            img = cv2.addWeighted(img, 1.0, self._noise[oy:oy + h, ox:ox + w], 1.0, -128.0)
+        return img, ((order, quads, bench_mask) if truth else None)
+
+    def _truth(self, pose: Pose, order: list[int], quads: np.ndarray, bench_mask: np.ndarray,
+               masks: bool) -> RenderTruth:
+        plant = self.world.truth
+        cam = self.cam
+        cand = plant.modules_in_frustum(cam, pose)
+        if order:
+            cand = cand[np.isin(self._module_chunk[cand], order)]
+        vis_idx = np.zeros(0, int)
+        if cand.size:
+            # 5x5 grid of points inset 3 % inside each candidate module
+            g = np.linspace(0.03, 0.97, 5)
+            a, b = np.meshgrid(g, g)
+            a, b = a.ravel(), b.ravel()
+            cm = plant.corners_m[cand]  # (K, 4, 3)
+            top = cm[:, 0, None, :] * (1 - a)[None, :, None] + cm[:, 1, None, :] * a[None, :, None]
+            bot = cm[:, 3, None, :] * (1 - a)[None, :, None] + cm[:, 2, None, :] * a[None, :, None]
+            pts = top * (1 - b)[None, :, None] + bot * b[None, :, None]  # (K, 25, 3)
+            px, _ = self._canvas_project(pose, pts.reshape(-1, 3))
+            ui = np.clip(np.round(px[:, 0]).astype(int), 0, self._cw - 1)
+            vi = np.clip(np.round(px[:, 1]).astype(int), 0, self._ch - 1)
+            seen = bench_mask[vi, ui].reshape(len(cand), -1)
+            own = np.array([self._chunks[self._module_chunk[i]].serial for i in cand])
+            vis_idx = cand[(seen == own[:, None]).all(axis=1)]
+        corners_px = np.zeros((0, 4, 2))
+        if vis_idx.size:
+            corners_px, _ = project_points(cam, pose, plant.corners_m[vis_idx].reshape(-1, 3))
+            corners_px = corners_px.reshape(-1, 4, 2)
+        vis_set = set(int(i) for i in vis_idx)
+        gaps = []
+        for gp in plant.bench_gaps():
+            ga = plant.bench(gp.row, gp.bench_a).grid[:, -1]
+            gb = plant.bench(gp.row, gp.bench_b).grid[:, 0]
+            ends = [int(i) for i in np.concatenate([ga, gb]) if i >= 0]
+            if not ends or not all(i in vis_set for i in ends):
+                continue
+            p, z = project_points(cam, pose, gp.center_m[None, :])
+            if z[0] > 0 and inside_image(cam, p)[0]:
+                gaps.append(GapTruth(gp.row, gp.bench_a, gp.bench_b, float(p[0, 0]), float(p[0, 1])))
+        inst = rows = None
+        if masks:
+            inst_c = np.zeros((self._ch, self._cw), np.uint16)
+            row_c = np.zeros((self._ch, self._cw), np.uint8)
+            mod_px, _ = self._canvas_project(pose, plant.corners_m.reshape(-1, 3))
+            mod_px = mod_px.reshape(-1, 4, 2)
+            for ci in order:
+                cv2.fillConvexPoly(row_c, np.round(quads[ci] * 16).astype(np.int32), 255, cv2.LINE_8, shift=4)
+                for i in self._chunks[ci].modules:
+                    cv2.fillConvexPoly(inst_c, np.round(mod_px[i] * 16).astype(np.int32), int(i) + 1, cv2.LINE_8, shift=4)
+            mx, my = self._map_f
+            inst = cv2.remap(inst_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            rows = cv2.remap(row_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return RenderTruth(vis_idx, tuple(plant.ids[i] for i in vis_idx), corners_px, tuple(gaps), inst, rows)
+
+
+def _clip_halfplane(poly: list, a: float, b: float, c: float) -> list:
+    """Sutherland-Hodgman: the part of a convex polygon where a*u + b*v + c >= 0."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        p, q = poly[i], poly[(i + 1) % n]
+        fp, fq = a * p[0] + b * p[1] + c, a * q[0] + b * q[1] + c
+        if fp >= 0:
+            out.append(p)
+        if (fp >= 0) != (fq >= 0):
+            t = fp / (fp - fq)
+            out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
+    return out
+
+
+def _line_kernel(dx: float, dy: float) -> np.ndarray:
+    """Normalised linear motion-blur kernel of extent (dx, dy) [px]."""
+    n = int(np.ceil(max(abs(dx), abs(dy)))) | 1
+    n = max(n, 3)
+    k = np.zeros((n, n), np.float32)
+    c = (n - 1) / 2.0
+    steps = max(int(np.ceil(np.hypot(dx, dy) * 4)), 2)
+    for t in np.linspace(-0.5, 0.5, steps):
+        x, y = c + t * dx, c + t * dy
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        fx, fy = x - x0, y - y0
+        for (xx, yy, w) in ((x0, y0, (1 - fx) * (1 - fy)), (x0 + 1, y0, fx * (1 - fy)),
+                            (x0, y0 + 1, (1 - fx) * fy), (x0 + 1, y0 + 1, fx * fy)):
+            if 0 <= xx < n and 0 <= yy < n:
+                k[yy, xx] += w
+    return k / k.sum()
