@@ -1,0 +1,705 @@
+"""Edge-based semantic structure detection: the paper's training-free method (appendix B).
+
+Pipeline per frame (each stage timed, ``Detections.timings_ms``):
+
+1. ``rectify``: BGR -> gray, area-downscale to a maximum dimension of 800 px, undistort with
+   the camera model (one cached ``cv2.remap``); the working image has the pinhole camera
+   ``cam.scaled(w, h)`` without distortion, so module edges are straight lines.
+2. ``blur``: contrast stretch (2nd..98th percentile -> 0..255, so light and dark module types
+   reach Canny with the same contrast) and a Gaussian blur whose kernel adapts over time
+   (:class:`AdaptiveBlur`) so the focus measure (:func:`focus_measure`) meets the target.
+3. ``canny``/``hough``: Canny edges from the Sobel derivatives; edge pixels are split by their
+   gradient direction into the long (along-row, near the dominant direction) and the short
+   (across-row) family, and each family gets its own Hough transform and its own weight
+   (vote) threshold: long lines collect votes along the whole row, short ones only across
+   the bench height.
+4. ``cluster``: hierarchical clustering of each family with the Hausdorff line distance
+   (:func:`inspector.vision.edge_graph.hausdorff_line_distance`), cut at a distance threshold,
+   cluster = vector mean line.
+5. ``sphere``: lines -> great circles through ``K^-1``; vanishing direction of the long family
+   (consensus), then the short family's vanishing direction constrained perpendicular to it;
+   lines without perpendicular support are discarded.
+6. ``graph``: G(V, E) with vertices at the intersections and edges between consecutive
+   vertices supported by edge pixels; modules are its 4-vertex simple cycles that pass the
+   size and aspect filters; logical (line, column) coordinates from their adjacency.
+7. ``preseg`` (optional): a mask callable (e.g. the pre-segmentation U-Net at 400x225); keep
+   the largest segment and the segments near its middle axis, drop edges outside.
+8. Output: :class:`inspector.types.Detections` with corners in distorted full-resolution
+   pixels (TL, TR, BR, BL), plus :class:`EdgeResult` with the vertices and their logical
+   coordinates (:meth:`EdgeDetector.analyze`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from inspector.camera import CameraModel, distort_normalized, h20t_wide_1080p
+from inspector.errors import ConfigError, DetectorInputError
+from inspector.types import Detections, ModuleDetection
+from inspector.vision import edge_graph as eg
+
+MaskFn = Callable[[np.ndarray], np.ndarray]
+
+
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True, slots=True)
+class EdgeParams:
+    """Parameters of the edge method (pixels are working-image pixels unless named _full).
+
+    max_dim_px : working image maximum dimension (paper: 800) [px]
+    focus_target : target of :func:`focus_measure` (var of Laplacian / var of intensity) [px^-4]
+    blur_kernel_min_px, blur_kernel_max_px : odd Gaussian kernel bounds [px]
+    stretch_percentiles : contrast stretch input range [%]
+    canny_low, canny_high : Canny hysteresis thresholds on the L2 Sobel (3x3) gradient of the
+        stretched image [intensity/px x 8]
+    row_angle_deg, row_angle_tol_deg : prior image direction of the rows and how far the
+        dominant long direction may be from it [deg]
+    long_band_deg : edge pixels whose gradient is within this of the dominant long-edge
+        normal belong to the long family [deg]
+    hough_theta_deg, short_theta_deg : Hough angle resolution of the long and the short family
+        [deg] (rho resolution 1 px)
+    long_weight_min, short_weight_min : weight thresholds of the long family (standard Hough
+        votes [edge px]) and the short family (probabilistic Hough segment length [px])
+    short_max_gap_px : largest gap bridged inside one short segment [px]
+    max_lines_per_family : strongest Hough lines kept per family before clustering
+    refine_band_px : each Hough line is refitted (TLS) to the edge pixels within this [px]
+    cluster_distance_px : Hausdorff distance at which clustering stops [px]
+    vp_tol_deg : a line belongs to a vanishing direction when its great circle passes within
+        this angle [deg]
+    perp_tol_deg : maximum angle between the unconstrained short vanishing direction and the
+        great circle perpendicular to the long one [deg]
+    support_near_px, support_min : an edge of G(V,E) needs `support_min` of its samples within
+        `support_near_px` of an edge pixel
+    aspect_range : accepted module height / width in the working image [-]
+    side_range_px : accepted module side lengths [px]
+    neighbour_ratio_max : a module's width (height) may differ from the median of its line
+        (column) by at most this factor [-]
+    mask_axis_dist : other mask segments are kept when their centroid is within this many
+        half-thicknesses of the largest segment's middle axis [-]
+    mask_dilate_px : growth of the pre-segmentation mask before masking edges [px]
+    """
+
+    max_dim_px: int = 800
+    focus_target: float = 0.35
+    blur_kernel_min_px: int = 1
+    blur_kernel_max_px: int = 9
+    stretch_percentiles: tuple[float, float] = (2.0, 98.0)
+    canny_low: float = 120.0
+    canny_high: float = 300.0
+    row_angle_deg: float = 0.0
+    row_angle_tol_deg: float = 40.0
+    long_band_deg: float = 25.0
+    hough_theta_deg: float = 0.5
+    short_theta_deg: float = 1.0
+    short_max_gap_px: float = 3.0
+    long_weight_min: int = 120
+    short_weight_min: int = 25
+    max_lines_per_family: int = 250
+    refine_band_px: float = 5.0
+    cluster_distance_px: float = 6.0
+    vp_tol_deg: float = 1.0
+    perp_tol_deg: float = 3.0
+    support_near_px: float = 3.0
+    support_min: float = 0.6
+    aspect_range: tuple[float, float] = (0.2, 5.0)
+    side_range_px: tuple[float, float] = (6.0, 400.0)
+    neighbour_ratio_max: float = 1.45
+    mask_axis_dist: float = 2.0
+    mask_dilate_px: int = 4
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> None:
+            raise ConfigError(f"edge.{name} = {getattr(self, name)!r}: {why}")
+
+        if not 64 <= self.max_dim_px <= 4096:
+            bad("max_dim_px", "must be in [64, 4096]")
+        for name in ("blur_kernel_min_px", "blur_kernel_max_px"):
+            v = getattr(self, name)
+            if v < 1 or v % 2 == 0:
+                bad(name, "must be an odd kernel size >= 1")
+        if self.blur_kernel_max_px < self.blur_kernel_min_px:
+            bad("blur_kernel_max_px", "must be >= blur_kernel_min_px")
+        if not self.focus_target > 0:
+            bad("focus_target", "must be > 0")
+        if not 0 < self.canny_low <= self.canny_high:
+            bad("canny_low", "must satisfy 0 < canny_low <= canny_high")
+        if not 0 <= self.stretch_percentiles[0] < self.stretch_percentiles[1] <= 100:
+            bad("stretch_percentiles", "must be 0 <= lo < hi <= 100")
+        if not 0 < self.long_band_deg < 90:
+            bad("long_band_deg", "must be in (0, 90)")
+        if self.long_weight_min < 1 or self.short_weight_min < 1:
+            bad("short_weight_min", "vote thresholds must be >= 1")
+        if not self.cluster_distance_px > 0:
+            bad("cluster_distance_px", "must be > 0")
+        if not 0 < self.support_min <= 1:
+            bad("support_min", "must be in (0, 1]")
+        if not 0 < self.aspect_range[0] < self.aspect_range[1]:
+            bad("aspect_range", "must be 0 < min < max")
+        if not 0 < self.side_range_px[0] < self.side_range_px[1]:
+            bad("side_range_px", "must be 0 < min < max")
+        if not self.neighbour_ratio_max > 1:
+            bad("neighbour_ratio_max", "must be > 1")
+
+
+# --------------------------------------------------------------------------- 1. rectify
+@dataclass(frozen=True, slots=True)
+class Rectification:
+    """Cached maps from the working (undistorted, scaled) image to the input image.
+
+    cam_in : camera of the input image; cam_work : distortion-free camera of the working image
+    pyramid_levels : the input is first halved this many times (cv2.pyrDown, anti-aliased)
+    map1, map2 : cv2.remap maps (fixed point) working px -> pyramid-level distorted px
+    map_x, map_y : float maps working px -> full input px (for masks of any size)
+    """
+
+    cam_in: CameraModel
+    cam_work: CameraModel
+    pyramid_levels: int
+    map1: np.ndarray
+    map2: np.ndarray
+    map_x: np.ndarray
+    map_y: np.ndarray
+
+    @property
+    def work_size(self) -> tuple[int, int]:
+        return self.cam_work.width, self.cam_work.height
+
+
+def working_size(width: int, height: int, max_dim_px: int) -> tuple[int, int]:
+    """Size of the working image: the input scaled so its larger side is max_dim_px (never up)."""
+    s = min(1.0, max_dim_px / max(width, height))
+    return max(int(round(width * s)), 16), max(int(round(height * s)), 16)
+
+
+def make_rectification(cam: CameraModel, width: int, height: int, max_dim_px: int) -> Rectification:
+    """Undistort-and-scale maps for an input of width x height (camera scaled if it differs)."""
+    cam_in = cam if (cam.width, cam.height) == (width, height) else cam.scaled(width, height)
+    ww, wh = working_size(width, height, max_dim_px)
+    levels, pw, ph = 0, width, height
+    while (pw + 1) // 2 >= ww and (ph + 1) // 2 >= wh:  # halve while still >= the working size
+        pw, ph, levels = (pw + 1) // 2, (ph + 1) // 2, levels + 1
+    cam_pyr = cam_in.scaled(pw, ph)  # the distorted input after pyrDown
+    sw = cam_in.scaled(ww, wh)
+    cam_work = CameraModel(ww, wh, sw.fx, sw.fy, sw.cx, sw.cy)
+    mx, my = cv2.initUndistortRectifyMap(cam_pyr.k, cam_pyr.dist_array, None, cam_work.k, (ww, wh), cv2.CV_32FC1)
+    m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    # the float maps are kept in full-input pixels, for masks of any size
+    fx_, fy_ = width / pw, height / ph
+    return Rectification(cam_in, cam_work, levels, m1, m2, (mx + 0.5) * fx_ - 0.5, (my + 0.5) * fy_ - 0.5)
+
+
+def rectify_gray(image_bgr: np.ndarray, rect: Rectification) -> np.ndarray:
+    """BGR input -> undistorted gray working image (uint8)."""
+    ww, wh = rect.work_size
+    gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+    for _ in range(rect.pyramid_levels):
+        gray = cv2.pyrDown(gray)
+    return cv2.remap(gray, rect.map1, rect.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def work_to_distorted_px(rect: Rectification, pts_work_px: np.ndarray) -> np.ndarray:
+    """Working (undistorted) pixels (N, 2) -> distorted pixels of the full input image (N, 2)."""
+    p = np.asarray(pts_work_px, float).reshape(-1, 2)
+    cw, ci = rect.cam_work, rect.cam_in
+    xy = np.column_stack([(p[:, 0] - cw.cx) / cw.fx, (p[:, 1] - cw.cy) / cw.fy])
+    d = distort_normalized(ci, xy)
+    return np.column_stack([ci.fx * d[:, 0] + ci.cx, ci.fy * d[:, 1] + ci.cy])
+
+
+# --------------------------------------------------------------------------- 2. blur
+def stretch_contrast(gray: np.ndarray, percentiles: tuple[float, float] = (2.0, 98.0)) -> np.ndarray:
+    """Linear stretch so the given intensity percentiles map to 0 and 255 (uint8 -> uint8)."""
+    sample = gray[::4, ::4]
+    lo, hi = np.percentile(sample, percentiles)
+    if hi - lo < 1.0:
+        return gray.copy()
+    alpha = 255.0 / (hi - lo)
+    return cv2.convertScaleAbs(gray, alpha=alpha, beta=-lo * alpha)
+
+
+def focus_measure(gray: np.ndarray) -> float:
+    """Normalised focus measure F = var(Laplacian(I)) / var(I) [px^-4].
+
+    The paper adapts the blur to "the variance of the intensity"; the raw intensity variance
+    is dominated by the large dark/bright areas and barely changes with a few pixels of blur,
+    so we normalise the variance of the 3x3 Laplacian (the classic focus measure, which falls
+    monotonically with blur) by the intensity variance. F is invariant to contrast and
+    brightness (same F for light and dark module types at equal sharpness) and falls
+    monotonically as the Gaussian kernel grows.
+    """
+    _, sd = cv2.meanStdDev(gray)
+    v = float(sd[0, 0]) ** 2
+    if v < 1e-6:
+        return 0.0
+    _, sd_lap = cv2.meanStdDev(cv2.Laplacian(gray, cv2.CV_16S, ksize=1))
+    return float(sd_lap[0, 0]) ** 2 / v
+
+
+class AdaptiveBlur:
+    """Gaussian blur whose kernel adapts over frames so the focus measure meets a target.
+
+    Each call starts from the previous frame's kernel and increases it (by 2 px, odd sizes)
+    until ``focus_measure(blurred) <= target`` or the maximum kernel is reached (the paper's
+    rule). When the previous kernel already over-smooths (the next smaller kernel also meets
+    the target), it shrinks by one step per frame, so the kernel follows the scene slowly.
+    """
+
+    def __init__(self, focus_target: float, kernel_min_px: int = 1, kernel_max_px: int = 9) -> None:
+        if not focus_target > 0:
+            raise ConfigError(f"focus_target = {focus_target!r} must be > 0")
+        if kernel_min_px < 1 or kernel_min_px % 2 == 0 or kernel_max_px < kernel_min_px or kernel_max_px % 2 == 0:
+            raise ConfigError(f"blur kernel range [{kernel_min_px}, {kernel_max_px}] must be odd sizes, min <= max")
+        self.focus_target = float(focus_target)
+        self.kernel_min_px = int(kernel_min_px)
+        self.kernel_max_px = int(kernel_max_px)
+        self.kernel_px = int(kernel_min_px)
+        self.focus = float("nan")
+
+    @staticmethod
+    def blur(gray: np.ndarray, kernel_px: int) -> np.ndarray:
+        return gray if kernel_px <= 1 else cv2.GaussianBlur(gray, (kernel_px, kernel_px), 0)
+
+    def apply(self, gray: np.ndarray) -> np.ndarray:
+        """Blur one frame; updates ``kernel_px`` and ``focus`` (of the returned image)."""
+        k = self.kernel_px
+        if k > self.kernel_min_px:  # try one step smaller first
+            smaller = self.blur(gray, k - 2)
+            f = focus_measure(smaller)
+            if f <= self.focus_target:
+                self.kernel_px, self.focus = k - 2, f
+                return smaller
+        out = self.blur(gray, k)
+        f = focus_measure(out)
+        while f > self.focus_target and k < self.kernel_max_px:
+            k += 2
+            out = self.blur(gray, k)
+            f = focus_measure(out)
+        self.kernel_px, self.focus = k, f
+        return out
+
+
+# --------------------------------------------------------------------------- 3. edges, lines
+def canny_with_gradients(gray: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Canny edges (L2 gradient) and the Sobel derivatives it used (int16)."""
+    dx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3)
+    dy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3)
+    edges = cv2.Canny(dx, dy, low, high, L2gradient=True)
+    return edges, dx, dy
+
+
+def dominant_normal_angle(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray, prior_rad: float,
+                          tol_rad: float) -> float:
+    """Gradient direction (in [0, pi)) of the strongest edge family near the prior [rad].
+
+    ``prior_rad`` is the prior image direction of the rows; their edge normals are at
+    prior + pi/2. The magnitude-weighted histogram of gradient directions at edge pixels
+    (1 deg bins, smoothed) is searched within ``tol_rad`` of that normal.
+    """
+    v, u = np.nonzero(edges)
+    if len(v) == 0:
+        return (prior_rad + np.pi / 2) % np.pi
+    gx = dx[v, u].astype(np.float32)
+    gy = dy[v, u].astype(np.float32)
+    ang = np.mod(np.arctan2(gy, gx), np.pi)
+    mag = np.hypot(gx, gy)
+    hist, _ = np.histogram(ang, bins=180, range=(0.0, np.pi), weights=mag)
+    hist = np.convolve(np.concatenate([hist[-3:], hist, hist[:3]]), np.ones(5) / 5, mode="same")[3:-3]
+    centers = (np.arange(180) + 0.5) * np.pi / 180
+    normal = (prior_rad + np.pi / 2) % np.pi
+    diff = np.abs((centers - normal + np.pi / 2) % np.pi - np.pi / 2)
+    hist[diff > tol_rad] = -1.0
+    return float(centers[int(np.argmax(hist))])
+
+
+def split_edges(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray, normal_rad: float,
+                band_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Edge map -> (long, short) maps by the gradient direction's distance to normal_rad."""
+    v, u = np.nonzero(edges)
+    ang = np.arctan2(dy[v, u].astype(np.float32), dx[v, u].astype(np.float32))
+    is_long = np.abs(np.mod(ang - normal_rad + np.pi / 2, np.pi) - np.pi / 2) < band_rad
+    long_map = np.zeros_like(edges)
+    short_map = np.zeros_like(edges)
+    long_map[v[is_long], u[is_long]] = 255
+    short_map[v[~is_long], u[~is_long]] = 255
+    return long_map, short_map
+
+
+def hough_lines(edge_map: np.ndarray, threshold: int, theta_res_rad: float, max_lines: int,
+                theta_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Standard Hough transform with votes -> (lines (N, 3) normalised, votes (N,)).
+
+    OpenCV 5 ``HoughLinesWithAccumulator`` returns rows (rho, theta, votes); shapes (N, 3) and
+    (N, 1, 3) are both accepted. Only the ``max_lines`` strongest are kept.
+    """
+    kw = {}
+    if theta_range is not None:
+        kw = {"min_theta": max(0.0, theta_range[0]), "max_theta": min(np.pi, theta_range[1])}
+    out = cv2.HoughLinesWithAccumulator(edge_map, 1.0, theta_res_rad, int(threshold), **kw)
+    if out is None or len(out) == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    rtv = np.asarray(out, float).reshape(-1, 3)
+    rtv = rtv[np.argsort(-rtv[:, 2])[:max_lines]]
+    return eg.lines_from_hough(rtv[:, :2]), rtv[:, 2]
+
+
+def hough_segments(edge_map: np.ndarray, min_length_px: float, theta_res_rad: float, max_gap_px: float,
+                   max_lines: int) -> tuple[np.ndarray, np.ndarray]:
+    """Probabilistic Hough segments -> lines (N, 3) through the endpoints, weights = length [px],
+    and the segment endpoints (N, 2, 2).
+
+    Used for the short family: a column edge spans only the bench height, and the standard
+    transform would also sum texture edge pixels along the whole image height. OpenCV 5
+    ``HoughLinesP`` returns (N, 4); (N, 1, 4) is accepted too.
+    """
+    out = cv2.HoughLinesP(edge_map, 1.0, theta_res_rad, max(int(min_length_px * 0.5), 1),
+                          minLineLength=float(min_length_px), maxLineGap=float(max_gap_px))
+    if out is None or len(out) == 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2, 2))
+    seg = np.asarray(out, float).reshape(-1, 4)
+    length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+    order = np.argsort(-length)[:max_lines]
+    seg, length = seg[order], length[order]
+    ok = length > 0
+    lines = np.cross(np.column_stack([seg[ok, :2], np.ones(ok.sum())]), np.column_stack([seg[ok, 2:], np.ones(ok.sum())]))
+    return eg.normalize_lines(lines), length[ok], seg[ok].reshape(-1, 2, 2)
+
+
+# --------------------------------------------------------------------------- 7. pre-seg
+def presegmentation_keep(mask: np.ndarray, axis_dist: float = 2.0) -> np.ndarray:
+    """Keep the largest segment of a binary mask and the segments near its middle axis.
+
+    The middle axis is the principal axis of the largest segment (through its centroid); its
+    half-thickness is area / (2 * length along the axis). Another segment is kept when its
+    centroid lies within ``axis_dist`` half-thicknesses of the axis (e.g. the next bench of
+    the same row behind a bench gap), so neighbouring rows (parallel, offset) are dropped.
+
+    Returns
+    -------
+    uint8 mask (0/255) of the same size
+    """
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(m)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    big = 1 + int(np.argmax(areas))
+    ys, xs = np.nonzero(labels == big)
+    pts = np.column_stack([xs, ys]).astype(float)
+    c = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
+    d = vt[0]
+    along = (pts - c) @ d
+    length = max(float(along.max() - along.min()), 1.0)
+    half_thick = max(len(pts) / (2.0 * length), 1.0)
+    normal = np.array([-d[1], d[0]])
+    keep = np.zeros(n, bool)
+    keep[big] = True
+    for k in range(1, n):
+        if k != big and abs(float((cents[k] - c) @ normal)) <= axis_dist * half_thick:
+            keep[k] = True
+    return np.where(keep[labels], np.uint8(255), np.uint8(0))
+
+
+def mask_to_work(mask: np.ndarray, rect: Rectification, dilate_px: int) -> np.ndarray:
+    """A mask of the distorted input at any size -> working (rectified) image mask (0/255)."""
+    mh, mw = mask.shape
+    sx, sy = mw / rect.cam_in.width, mh / rect.cam_in.height
+    mx = (rect.map_x + 0.5) * sx - 0.5
+    my = (rect.map_y + 0.5) * sy - 0.5
+    out = cv2.remap(mask, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if dilate_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        out = cv2.dilate(out, k)
+    return out
+
+
+# --------------------------------------------------------------------------- result
+@dataclass(frozen=True, slots=True)
+class EdgeResult:
+    """Everything the edge method found in one frame.
+
+    detections : the shared detection interface (corners in distorted full-resolution px)
+    vertices_px : (M, 2) graph vertices used by the modules, distorted full-resolution px
+    vertex_rc : (M, 2) logical (line boundary, column boundary) of each vertex within its
+        component: module (r, c) has corners TL (r, c), TR (r, c+1), BR (r+1, c+1), BL (r+1, c)
+    vertex_component : (M,) component id (0 = the largest connected module structure)
+    module_component : (N,) component id of each detection
+    module_vertices : (N, 4) indices into vertices_px of each module's TL, TR, BR, BL
+    long_lines, short_lines : (A, 3), (B, 3) accepted lines in the working image, sorted top to
+        bottom / left to right
+    vp_long, vp_short : (3,) unit vanishing directions in the camera frame
+    blur_kernel_px, focus : adaptive blur state after this frame
+    cam_work : camera of the working (undistorted) image
+    """
+
+    detections: Detections
+    vertices_px: np.ndarray
+    vertex_rc: np.ndarray
+    vertex_component: np.ndarray
+    module_component: np.ndarray
+    module_vertices: np.ndarray
+    long_lines: np.ndarray
+    short_lines: np.ndarray
+    vp_long: np.ndarray
+    vp_short: np.ndarray
+    blur_kernel_px: int
+    focus: float
+    cam_work: CameraModel
+    debug: dict = field(default_factory=dict)
+
+
+def _sort_lines(lines: np.ndarray, center: np.ndarray, sign_axis: int) -> np.ndarray:
+    """Orient lines so component `sign_axis` of the normal is >= 0, sort by offset at centre."""
+    if len(lines) == 0:
+        return lines
+    l = lines * np.where(lines[:, sign_axis] < 0, -1.0, 1.0)[:, None]
+    key = -(l[:, 0] * center[0] + l[:, 1] * center[1] + l[:, 2])
+    return l[np.argsort(key)]
+
+
+def _quad_size(q: np.ndarray) -> tuple[float, float]:
+    w = 0.5 * (np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3]))
+    h = 0.5 * (np.linalg.norm(q[3] - q[0]) + np.linalg.norm(q[2] - q[1]))
+    return float(w), float(h)
+
+
+# --------------------------------------------------------------------------- detector
+class EdgeDetector:
+    """The edge method behind the shared detector protocol (``name``, ``detect``).
+
+    Parameters
+    ----------
+    camera : camera model of the input images (default: H20T wide 1080p); inputs of another
+        size use the same lens scaled to that size
+    params : :class:`EdgeParams` (or keyword overrides through ``**overrides``)
+    mask_fn : optional pre-segmentation, image BGR (H, W, 3) uint8 -> uint8 mask of PV area of
+        any size (e.g. the 400x225 pre-segmentation U-Net); None disables it
+    """
+
+    name = "edge"
+
+    def __init__(self, camera: CameraModel | None = None, params: EdgeParams | None = None,
+                 mask_fn: MaskFn | None = None, **overrides) -> None:
+        base = params or EdgeParams()
+        if overrides:
+            unknown = set(overrides) - set(EdgeParams.__dataclass_fields__)
+            if unknown:
+                raise ConfigError(f"edge: unknown parameter(s) {sorted(unknown)}")
+            from dataclasses import replace
+
+            base = replace(base, **overrides)
+        self.params = base
+        self.camera = camera or h20t_wide_1080p()
+        self.mask_fn = mask_fn
+        self.blur = AdaptiveBlur(base.focus_target, base.blur_kernel_min_px, base.blur_kernel_max_px)
+        self._rect: dict[tuple[int, int], Rectification] = {}
+
+    def rectification(self, width: int, height: int) -> Rectification:
+        """Cached undistortion maps for an input size."""
+        key = (width, height)
+        if key not in self._rect:
+            self._rect[key] = make_rectification(self.camera, width, height, self.params.max_dim_px)
+        return self._rect[key]
+
+    def detect(self, image_bgr: np.ndarray) -> Detections:
+        """Image BGR (H, W, 3) uint8 -> Detections (corners in distorted input pixels)."""
+        return self.analyze(image_bgr).detections
+
+    def analyze(self, image_bgr: np.ndarray) -> EdgeResult:
+        """Run the whole method and return the detections with the graph vertices."""
+        from inspector.vision.detector import StageClock, check_image
+
+        check_image(image_bgr, "edge detector")
+        p = self.params
+        clock = StageClock()
+        h_in, w_in = image_bgr.shape[:2]
+        rect = self.rectification(w_in, h_in)
+        ww, wh = rect.work_size
+        gray = rectify_gray(image_bgr, rect)
+        clock.lap("rectify")
+
+        work_mask = None
+        if self.mask_fn is not None:
+            raw = np.asarray(self.mask_fn(image_bgr))
+            if raw.ndim != 2 or raw.dtype != np.uint8:
+                raise DetectorInputError(f"edge detector: mask_fn must return a 2D uint8 mask, got "
+                                         f"shape {raw.shape} dtype {raw.dtype}")
+            work_mask = mask_to_work(presegmentation_keep(raw, p.mask_axis_dist), rect, p.mask_dilate_px)
+            clock.lap("preseg")
+
+        blurred = self.blur.apply(stretch_contrast(gray, p.stretch_percentiles))
+        clock.lap("blur")
+
+        edges, dx, dy = canny_with_gradients(blurred, p.canny_low, p.canny_high)
+        if work_mask is not None:
+            edges = cv2.bitwise_and(edges, work_mask)
+        clock.lap("canny")
+
+        normal = dominant_normal_angle(edges, dx, dy, np.radians(p.row_angle_deg), np.radians(p.row_angle_tol_deg))
+        band = np.radians(p.long_band_deg)
+        long_map, short_map = split_edges(edges, dx, dy, normal, band)
+        th_res = np.radians(p.hough_theta_deg)
+        lo_t, hi_t = normal - band, normal + band
+        theta_range = (lo_t, hi_t) if lo_t >= 0 and hi_t <= np.pi else None
+        l_lines, l_votes = hough_lines(long_map, p.long_weight_min, th_res, p.max_lines_per_family, theta_range)
+        s_lines, s_votes, s_seg = hough_segments(short_map, p.short_weight_min, np.radians(p.short_theta_deg),
+                                                 p.short_max_gap_px, p.max_lines_per_family)
+        if len(s_lines):  # short family: directions outside the long band only
+            s_ang = np.mod(np.arctan2(s_lines[:, 1], s_lines[:, 0]), np.pi)
+            far = np.abs(np.mod(s_ang - normal + np.pi / 2, np.pi) - np.pi / 2) >= band
+            s_lines, s_votes, s_seg = s_lines[far], s_votes[far], s_seg[far]
+        clock.lap("hough")
+        l_lines, l_votes = _crossing(l_lines, l_votes, ww, wh)
+        s_lines, s_votes, s_seg = _crossing(s_lines, s_votes, ww, wh, s_seg)
+        l_cl, l_w, _ = eg.cluster_lines(l_lines, l_votes, ww, wh, p.cluster_distance_px)
+        s_cl, s_w, s_lab = eg.cluster_lines(s_lines, s_votes, ww, wh, p.cluster_distance_px)
+        clock.lap("cluster")
+        # refit the cluster lines to their edge pixels, then merge lines that met
+        lv, lu = np.nonzero(long_map)
+        sv, su = np.nonzero(short_map)
+        s_ext = _cluster_extents(s_cl, s_seg, s_lab)
+        l_cl, _ = eg.refine_lines(l_cl, np.column_stack([lu, lv]), p.refine_band_px)
+        s_cl, _ = eg.refine_lines(s_cl, np.column_stack([su, sv]), p.refine_band_px, s_ext)
+        l_cl, l_w = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
+        s_cl, s_w = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px)
+        clock.lap("refine")
+
+        k = rect.cam_work.k
+        vp_long = vp_short = np.full(3, np.nan)
+        debug: dict = {"n_hough": (len(l_lines), len(s_lines)), "n_clusters": (len(l_cl), len(s_cl))}
+        if len(l_cl) >= 1 and len(s_cl) >= 1:
+            tol = np.radians(p.vp_tol_deg)
+            nl = eg.great_circle_normals(l_cl, k)
+            ns = eg.great_circle_normals(s_cl, k)
+            vp_long, in_l = eg.robust_vanishing_direction(nl, l_w, tol)
+            vp_short, in_s = eg.robust_vanishing_direction(ns, s_w, tol, orthogonal_to=vp_long)
+            if in_s.sum() >= 2:  # perpendicularity check on the unconstrained estimate
+                free = eg.vanishing_direction(ns[in_s], s_w[in_s])
+                perp_err = abs(90.0 - eg.angle_between_directions_deg(free, vp_long))
+                debug["perp_error_deg"] = perp_err
+                if perp_err > p.perp_tol_deg and in_s.sum() >= 3:
+                    in_s[:] = False
+            l_cl, s_cl = l_cl[in_l], s_cl[in_s]
+        else:
+            l_cl, s_cl = l_cl[:0], s_cl[:0]
+        centre = np.array([(ww - 1) / 2.0, (wh - 1) / 2.0])
+        l_sorted = _sort_lines(l_cl, centre, 1)
+        s_sorted = _sort_lines(s_cl, centre, 0)
+        clock.lap("sphere")
+
+        r_near = int(np.floor(p.support_near_px))
+        near = cv2.dilate(edges, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_near + 1, 2 * r_near + 1))) \
+            if r_near > 0 else edges
+        dist = np.where(near > 0, np.float32(0.0), np.float32(np.inf))  # 0 = an edge within support_near_px
+        graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min)
+        cycles = eg.simple_4_cycles(graph.adjacency())
+        support = {(int(a), int(b)): float(s) for (a, b), s in zip(graph.edges, graph.edge_support)}
+        cells, quads, scores, vids = [], [], [], []
+        for cyc in cycles:
+            vl = graph.vertex_lines[list(cyc)]
+            li, sj = np.unique(vl[:, 0]), np.unique(vl[:, 1])
+            if len(li) != 2 or len(sj) != 2:
+                continue
+            lookup = {(int(a), int(b)): v for v, (a, b) in zip(cyc, vl)}
+            order = [lookup[(li[0], sj[0])], lookup[(li[0], sj[1])], lookup[(li[1], sj[1])], lookup[(li[1], sj[0])]]
+            q = graph.vertices_px[order]
+            w_px, h_px = _quad_size(q)
+            if not (p.side_range_px[0] <= min(w_px, h_px) and max(w_px, h_px) <= p.side_range_px[1]):
+                continue
+            if not p.aspect_range[0] <= h_px / w_px <= p.aspect_range[1]:
+                continue
+            ring = order + order[:1]
+            s = np.mean([support[(min(a, b), max(a, b))] for a, b in zip(ring[:-1], ring[1:])])
+            cells.append((int(li[0]), int(sj[0]), int(li[1]), int(sj[1])))
+            quads.append(q)
+            scores.append(float(s))
+            vids.append(order)
+        keep = _neighbour_size_filter(cells, quads, p.neighbour_ratio_max)
+        cells = [c for c, kk in zip(cells, keep) if kk]
+        quads = [q for q, kk in zip(quads, keep) if kk]
+        scores = [s for s, kk in zip(scores, keep) if kk]
+        vids = [v for v, kk in zip(vids, keep) if kk]
+        rc, comp = eg.logical_coordinates(cells)
+        clock.lap("graph")
+
+        # output in distorted full-resolution pixels
+        used = sorted({v for vs in vids for v in vs})
+        remap = {v: i for i, v in enumerate(used)}
+        vert_full = work_to_distorted_px(rect, graph.vertices_px[used]) if used else np.zeros((0, 2))
+        vert_rc = np.zeros((len(used), 2), int)
+        vert_comp = np.zeros(len(used), int)
+        mods = []
+        mod_vids = np.zeros((len(vids), 4), int)
+        for n_mod, (vs, (r, c), cp, s) in enumerate(zip(vids, rc, comp, scores)):
+            idx = [remap[v] for v in vs]
+            mod_vids[n_mod] = idx
+            for (dr, dc), i in zip(((0, 0), (0, 1), (1, 1), (1, 0)), idx):
+                vert_rc[i] = (r + dr, c + dc)
+                vert_comp[i] = cp
+            q = vert_full[idx]
+            w_px, h_px = _quad_size(q)
+            top = (q[1] - q[0]) + (q[2] - q[3])
+            mods.append(ModuleDetection(
+                corners_px=q.copy(), center_px=(float(q[:, 0].mean()), float(q[:, 1].mean())),
+                size_px=(w_px, h_px), angle_rad=float(np.arctan2(top[1], top[0])), score=s,
+                logical_rc=(int(r), int(c))))
+        clock.lap("post")
+        det = Detections(tuple(mods), clock.done(), "edge")
+        return EdgeResult(det, vert_full, vert_rc, vert_comp, np.asarray(comp, int), mod_vids,
+                          l_sorted, s_sorted, vp_long, vp_short, self.blur.kernel_px, self.blur.focus,
+                          rect.cam_work, debug)
+
+
+def _crossing(lines: np.ndarray, votes: np.ndarray, w: int, h: int, seg: np.ndarray | None = None):
+    """Keep the lines that cross the image."""
+    if len(lines) == 0:
+        return (lines, votes) if seg is None else (lines, votes, seg)
+    _, _, ok = eg.border_points(lines, w, h)
+    return (lines[ok], votes[ok]) if seg is None else (lines[ok], votes[ok], seg[ok])
+
+
+def _cluster_extents(cl: np.ndarray, seg: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Extent (2, 2) of each cluster's segments, projected on the cluster line."""
+    out = np.zeros((len(cl), 2, 2))
+    for k, l in enumerate(cl):
+        pts = seg[labels == k].reshape(-1, 2)
+        d = np.array([-l[1], l[0]])
+        t = pts @ d
+        foot = pts - (pts @ l[:2] + l[2])[:, None] * l[None, :2]
+        out[k] = foot[[np.argmin(t), np.argmax(t)]]
+    return out
+
+
+def _merge(lines: np.ndarray, weights: np.ndarray, w: int, h: int, dist_px: float):
+    """Second clustering pass after refinement (lines that converged onto one edge)."""
+    if len(lines) < 2:
+        return lines, weights
+    lines, weights = _crossing(lines, weights, w, h)
+    cl, cw, _ = eg.cluster_lines(lines, weights, w, h, dist_px)
+    return cl, cw
+
+
+def _neighbour_size_filter(cells, quads, ratio_max: float) -> np.ndarray:
+    """Drop cells whose width (height) deviates from the median of their line (column)."""
+    n = len(cells)
+    keep = np.ones(n, bool)
+    if n == 0:
+        return keep
+    sizes = np.array([_quad_size(q) for q in quads])
+    for key_idx, dim in (((0, 2), 0), ((1, 3), 1)):
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, c in enumerate(cells):
+            groups.setdefault((c[key_idx[0]], c[key_idx[1]]), []).append(i)
+        for members in groups.values():
+            if len(members) < 3:
+                continue
+            med = np.median(sizes[members, dim])
+            for i in members:
+                r = sizes[i, dim] / med
+                if r > ratio_max or r < 1.0 / ratio_max:
+                    keep[i] = False
+    return keep

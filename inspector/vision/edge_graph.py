@@ -1,0 +1,474 @@
+"""Geometry of the edge method (paper, appendix B): lines, clustering, Gaussian sphere, graph.
+
+Pure functions on homogeneous image lines ``l = (a, b, c)`` with ``a*u + b*v + c = 0`` and
+``a^2 + b^2 = 1`` (so ``|l . (u, v, 1)|`` is the point-line distance in pixels). All pixels
+here are *rectified* (undistorted) pixels of the working image; the camera matrix is the one
+of that image. :mod:`inspector.vision.edge` runs the image stages and calls these.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+# --------------------------------------------------------------------------- lines
+def lines_from_hough(rho_theta: np.ndarray) -> np.ndarray:
+    """OpenCV Hough ``(rho, theta)`` rows -> normalised homogeneous lines (N, 3).
+
+    OpenCV's line is ``u cos(theta) + v sin(theta) = rho``.
+    """
+    rt = np.asarray(rho_theta, float)
+    rt = rt.reshape(-1, rt.shape[-1])  # HoughLines (N, 1, 2); WithAccumulator (N, 3)
+    rho, th = rt[:, 0], rt[:, 1]
+    return np.stack([np.cos(th), np.sin(th), -rho], axis=1)
+
+
+def normalize_lines(lines: np.ndarray) -> np.ndarray:
+    """Scale lines (N, 3) so that a^2 + b^2 = 1."""
+    l = np.asarray(lines, float).reshape(-1, 3)
+    n = np.hypot(l[:, 0], l[:, 1])
+    if np.any(n < 1e-12):
+        raise ValueError("a line with a = b = 0 (the line at infinity) has no image border points")
+    return l / n[:, None]
+
+
+def line_through(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Normalised line through two image points (u, v) [px]."""
+    return normalize_lines(np.cross([p[0], p[1], 1.0], [q[0], q[1], 1.0]))[0]
+
+
+def border_points(lines: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Intersections l0, l1 of each line with the image border rectangle.
+
+    The border is the rectangle of pixel centres ``[0, W-1] x [0, H-1]``.
+
+    Returns
+    -------
+    p0, p1 : (N, 2) the two border points of each line [px] (NaN where it misses the image)
+    ok : (N,) bool, the line crosses the image
+    """
+    l = normalize_lines(lines)
+    n = len(l)
+    xmax, ymax = float(width - 1), float(height - 1)
+    cand = np.full((n, 4, 2), np.nan)
+    a, b, c = l[:, 0], l[:, 1], l[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k, x in enumerate((0.0, xmax)):  # vertical borders: v = -(a x + c) / b
+            y = -(a * x + c) / b
+            cand[:, k] = np.stack([np.full(n, x), y], axis=1)
+        for k, y in enumerate((0.0, ymax)):  # horizontal borders: u = -(b y + c) / a
+            x = -(b * y + c) / a
+            cand[:, 2 + k] = np.stack([x, np.full(n, y)], axis=1)
+    eps = 1e-6
+    inside = (
+        np.isfinite(cand).all(axis=2)
+        & (cand[..., 0] >= -eps) & (cand[..., 0] <= xmax + eps)
+        & (cand[..., 1] >= -eps) & (cand[..., 1] <= ymax + eps)
+    )
+    p0 = np.full((n, 2), np.nan)
+    p1 = np.full((n, 2), np.nan)
+    ok = np.zeros(n, bool)
+    for i in range(n):
+        pts = cand[i][inside[i]]
+        if len(pts) < 2:
+            continue
+        # the two most distant candidates (corners can appear twice)
+        d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        j, k = np.unravel_index(np.argmax(d), d.shape)
+        if d[j, k] < 1e-9:
+            continue
+        p0[i], p1[i], ok[i] = pts[j], pts[k], True
+    return p0, p1, ok
+
+
+def refine_lines(lines: np.ndarray, pts_px: np.ndarray, band_px: float,
+                 extents: np.ndarray | None = None, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares refit of each line to the edge pixels within ``band_px`` of it.
+
+    Both flanks of a bright module frame band fall inside the band, so the refit converges to
+    the band's centre line, i.e. the boundary between two modules, below the Hough
+    quantisation.
+
+    Parameters
+    ----------
+    lines : (N, 3) lines; pts_px : (M, 2) edge pixels [px]
+    extents : optional (N, 2, 2) segment endpoints; only pixels projecting onto the segment
+        (with a margin of band_px) are used
+    Returns
+    -------
+    lines : (N, 3) refined (unchanged where fewer than 5 pixels support a line)
+    n_support : (N,) number of pixels used
+    """
+    l = normalize_lines(lines).copy()
+    pts = np.asarray(pts_px, float).reshape(-1, 2)
+    count = np.zeros(len(l), int)
+    if len(pts) == 0:
+        return l, count
+    for i in range(len(l)):
+        cand = pts
+        if extents is not None:
+            p0, p1 = extents[i]
+            d = p1 - p0
+            n2 = float(d @ d)
+            if n2 > 0:
+                t = (pts - p0) @ d / n2
+                m = band_px / np.sqrt(n2)
+                cand = pts[(t >= -m) & (t <= 1 + m)]
+        for _ in range(iterations):
+            sel = cand[np.abs(cand @ l[i, :2] + l[i, 2]) < band_px]
+            if len(sel) < 5:
+                break
+            c = sel.mean(axis=0)
+            _, _, vt = np.linalg.svd(sel - c, full_matrices=False)
+            nrm = vt[1]
+            if nrm @ l[i, :2] < 0:
+                nrm = -nrm
+            l[i] = [nrm[0], nrm[1], -float(nrm @ c)]
+            count[i] = len(sel)
+    return l, count
+
+
+def hausdorff_line_distance(lines: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Pairwise Hausdorff distance of lines inside the image (paper, eq. B.1) [px].
+
+    ``H(L, K) = max(d(l0, K), d(l1, K), d(k0, L), d(k1, L))`` where ``l0, l1`` (``k0, k1``)
+    are the intersections of L (K) with the image border and ``d`` is the point-line distance.
+
+    Parameters
+    ----------
+    lines : (N, 3) homogeneous lines; each must cross the image
+    width, height : image size [px]
+
+    Returns
+    -------
+    (N, N) symmetric matrix with a zero diagonal [px]
+    """
+    l = normalize_lines(lines)
+    p0, p1, ok = border_points(l, width, height)
+    if not ok.all():
+        raise ValueError(f"lines {np.flatnonzero(~ok).tolist()} do not cross the {width}x{height} image")
+    h0 = np.column_stack([p0, np.ones(len(l))])
+    h1 = np.column_stack([p1, np.ones(len(l))])
+    d0 = np.abs(h0 @ l.T)  # d0[i, j] = d(p0_i, L_j)
+    d1 = np.abs(h1 @ l.T)
+    d = np.maximum(np.maximum(d0, d1), np.maximum(d0.T, d1.T))
+    np.fill_diagonal(d, 0.0)
+    return d
+
+
+def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: int,
+                  max_distance_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Agglomerative clustering of lines with the Hausdorff distance, cut at a threshold.
+
+    scipy's hierarchical clustering (complete linkage: every pair inside a cluster is closer
+    than the threshold) stops merging when the inter-cluster distance reaches
+    ``max_distance_px``. Each cluster is represented by the weighted vector mean of its
+    members' line vectors (signs aligned first).
+
+    Returns
+    -------
+    mean_lines : (M, 3) normalised representative lines
+    cluster_weight : (M,) summed weights of the members
+    labels : (N,) cluster index of every input line
+    """
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+
+    l = normalize_lines(lines)
+    w = np.asarray(weights, float).reshape(-1)
+    if len(l) == 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, int)
+    if len(l) == 1:
+        return l.copy(), w.copy(), np.zeros(1, int)
+    d = hausdorff_line_distance(l, width, height)
+    z = linkage(squareform(d, checks=False), method="complete")
+    labels = fcluster(z, t=max_distance_px, criterion="distance") - 1
+    m = labels.max() + 1
+    out = np.zeros((m, 3))
+    cw = np.zeros(m)
+    for k in range(m):
+        idx = np.flatnonzero(labels == k)
+        ref = l[idx[np.argmax(w[idx])]]
+        members = l[idx] * np.sign(l[idx, :2] @ ref[:2])[:, None]
+        out[k] = (members * w[idx, None]).sum(axis=0)
+        cw[k] = w[idx].sum()
+    return normalize_lines(out), cw, labels
+
+
+# --------------------------------------------------------------------------- Gaussian sphere
+def great_circle_normals(lines: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Image lines -> unit normals of their great circles on the Gaussian sphere.
+
+    A ray through pixel x is ``d = K^-1 x``; x lies on l iff ``l^T K K^-1 x = (K^T l)^T d = 0``,
+    so the plane through the projection centre and the line has normal ``K^T l``.
+    """
+    n = np.asarray(lines, float).reshape(-1, 3) @ np.asarray(k, float)  # rows: (K^T l)^T
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def vanishing_direction(normals: np.ndarray, weights: np.ndarray | None = None,
+                        orthogonal_to: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares common point of great circles: unit v minimising sum w_i (n_i . v)^2.
+
+    With ``orthogonal_to = u`` the solution is restricted to the great circle perpendicular to
+    u (the vanishing direction of a family perpendicular in 3D to the family of u).
+    """
+    n = np.asarray(normals, float).reshape(-1, 3)
+    w = np.ones(len(n)) if weights is None else np.asarray(weights, float)
+    if orthogonal_to is None:
+        m = (n * w[:, None]).T @ n
+        _, vecs = np.linalg.eigh(m)
+        v = vecs[:, 0]
+    else:
+        u = np.asarray(orthogonal_to, float) / np.linalg.norm(orthogonal_to)
+        e1 = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(u, e1)
+        p = n @ np.column_stack([e1, e2])  # (N, 2)
+        _, vecs = np.linalg.eigh((p * w[:, None]).T @ p)
+        v = vecs[0, 0] * e1 + vecs[1, 0] * e2
+    v = v / np.linalg.norm(v)
+    return v if v[2] >= 0 else -v
+
+
+def robust_vanishing_direction(normals: np.ndarray, weights: np.ndarray, tol_rad: float,
+                               orthogonal_to: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Vanishing direction of a line family with outliers (exhaustive consensus, then refit).
+
+    Hypotheses are the intersections of great-circle pairs (``n_i x n_j``), or, with
+    ``orthogonal_to = u``, the single-line hypotheses ``u x n_i`` that are perpendicular to u.
+    Inliers: lines whose great circle passes within ``tol_rad`` of v (``|n . v| < sin tol``).
+    The hypothesis with the largest inlier weight is refitted on its inliers.
+
+    Returns
+    -------
+    v : (3,) unit vanishing direction (z >= 0)
+    inliers : (N,) bool
+    """
+    n = np.asarray(normals, float).reshape(-1, 3)
+    w = np.asarray(weights, float).reshape(-1)
+    if len(n) == 0:
+        raise ValueError("no lines to estimate a vanishing direction from")
+    s = np.sin(tol_rad)
+    top = np.argsort(-w)[:40]
+    if orthogonal_to is None:
+        if len(n) == 1:
+            return np.array([0.0, 0.0, 1.0]), np.ones(1, bool)
+        i, j = np.triu_indices(len(top), 1)
+        hyp = np.cross(n[top[i]], n[top[j]])
+    else:
+        hyp = np.cross(np.asarray(orthogonal_to, float), n[top])
+    norm = np.linalg.norm(hyp, axis=1)
+    hyp = hyp[norm > 1e-9] / norm[norm > 1e-9, None]
+    if len(hyp) == 0:
+        hyp = np.array([np.cross(orthogonal_to, [0.0, 0.0, 1.0]) if orthogonal_to is not None else [0, 0, 1.0]])
+        hyp /= np.linalg.norm(hyp, axis=1, keepdims=True)
+    score = (np.abs(n @ hyp.T) < s).T.astype(float) @ w
+    best = hyp[np.argmax(score)]
+    inl = np.abs(n @ best) < s
+    for _ in range(2):
+        v = vanishing_direction(n[inl], w[inl], orthogonal_to) if inl.sum() >= (1 if orthogonal_to is not None else 2) else best
+        inl = np.abs(n @ v) < s
+    return v, inl
+
+
+def angle_between_directions_deg(u: np.ndarray, v: np.ndarray) -> float:
+    """Angle between two undirected 3D directions [deg] in [0, 90]."""
+    c = abs(float(np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v))))
+    return float(np.degrees(np.arccos(np.clip(c, 0.0, 1.0))))
+
+
+# --------------------------------------------------------------------------- graph
+@dataclass(frozen=True, slots=True)
+class LineGraph:
+    """G(V, E) of the paper: vertices at long x short line intersections, edges between
+    consecutive vertices on one line that are supported by image edges.
+
+    vertices_px : (M, 2) rectified working pixels
+    vertex_lines : (M, 2) (long line index, short line index), indices into the sorted lines
+    edges : (K, 2) vertex index pairs (i < j)
+    edge_support : (K,) fraction of the segment covered by edge pixels [0..1]
+    """
+
+    vertices_px: np.ndarray
+    vertex_lines: np.ndarray
+    edges: np.ndarray
+    edge_support: np.ndarray
+
+    def adjacency(self) -> list[set[int]]:
+        adj: list[set[int]] = [set() for _ in range(len(self.vertices_px))]
+        for a, b in self.edges:
+            adj[int(a)].add(int(b))
+            adj[int(b)].add(int(a))
+        return adj
+
+
+def intersect(l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
+    """Homogeneous intersections of line arrays (broadcast) -> (..., 2) points (inf if parallel)."""
+    x = np.cross(l1, l2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return x[..., :2] / x[..., 2:3]
+
+
+def segment_support(dist_px: np.ndarray, p: np.ndarray, q: np.ndarray, near_px: float) -> float:
+    """Fraction of samples (1 px apart) on segment p-q whose edge distance is <= near_px."""
+    n = max(int(np.ceil(np.linalg.norm(q - p))), 2)
+    t = np.linspace(0.0, 1.0, n)
+    pts = p[None] + t[:, None] * (q - p)[None]
+    u = np.clip(np.rint(pts[:, 0]).astype(int), 0, dist_px.shape[1] - 1)
+    v = np.clip(np.rint(pts[:, 1]).astype(int), 0, dist_px.shape[0] - 1)
+    return float(np.mean(dist_px[v, u] <= near_px))
+
+
+def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: np.ndarray,
+                     near_px: float, min_support: float, margin_px: float = 1.0,
+                     max_rounds: int = 4) -> LineGraph:
+    """Vertices at the long x short intersections, edges between consecutive supported ones.
+
+    ``dist_px`` is the distance transform of the edge map (distance to the nearest edge pixel).
+    A candidate vertex is kept only if it is a corner: it has a supported edge on its long line
+    *and* on its short line; removing a vertex reconnects its neighbours on the line, so the
+    edges are recomputed until nothing changes (a short line of another row crossing a module
+    edge must not split that edge).
+
+    Parameters
+    ----------
+    long_lines, short_lines : (A, 3), (B, 3) lines of the two families (any order)
+    dist_px : (H, W) float distance to the nearest edge pixel [px]
+    near_px : a sample is supported when its edge distance is <= near_px [px]
+    min_support : minimum supported fraction of a graph edge [0..1]
+    """
+    h, w = dist_px.shape
+    la, lb = len(long_lines), len(short_lines)
+    if la == 0 or lb == 0:
+        return LineGraph(np.zeros((0, 2)), np.zeros((0, 2), int), np.zeros((0, 2), int), np.zeros(0))
+    pts = intersect(long_lines[:, None, :], short_lines[None, :, :])  # (A, B, 2)
+    alive = (
+        np.isfinite(pts).all(axis=2)
+        & (pts[..., 0] >= margin_px) & (pts[..., 0] <= w - 1 - margin_px)
+        & (pts[..., 1] >= margin_px) & (pts[..., 1] <= h - 1 - margin_px)
+    )
+    # parameter of each vertex along its long line (direction (-b, a)) and short line
+    t_long = pts[..., 0] * (-long_lines[:, None, 1]) + pts[..., 1] * long_lines[:, None, 0]
+    t_short = pts[..., 0] * (-short_lines[None, :, 1]) + pts[..., 1] * short_lines[None, :, 0]
+    cache: dict[tuple[int, int, int, int], float] = {}
+
+    def support(a: tuple[int, int], b: tuple[int, int]) -> float:
+        key = (a[0], a[1], b[0], b[1])
+        if key not in cache:
+            cache[key] = segment_support(dist_px, pts[a], pts[b], near_px)
+        return cache[key]
+
+    def edges_of(alive_mask: np.ndarray) -> list[tuple[tuple[int, int], tuple[int, int], float]]:
+        out = []
+        for i in range(la):  # along long lines
+            js = np.flatnonzero(alive_mask[i])
+            js = js[np.argsort(t_long[i, js])]
+            for j0, j1 in zip(js[:-1], js[1:]):
+                s = support((i, j0), (i, j1))
+                if s >= min_support:
+                    out.append(((i, j0), (i, j1), s))
+        for j in range(lb):  # along short lines
+            is_ = np.flatnonzero(alive_mask[:, j])
+            is_ = is_[np.argsort(t_short[is_, j])]
+            for i0, i1 in zip(is_[:-1], is_[1:]):
+                s = support((i0, j), (i1, j))
+                if s >= min_support:
+                    out.append(((i0, j), (i1, j), s))
+        return out
+
+    for _ in range(max_rounds):
+        edges = edges_of(alive)
+        on_long = np.zeros_like(alive)
+        on_short = np.zeros_like(alive)
+        for a, b, _s in edges:
+            if a[0] == b[0]:
+                on_long[a] = on_long[b] = True
+            else:
+                on_short[a] = on_short[b] = True
+        new_alive = alive & on_long & on_short
+        if np.array_equal(new_alive, alive):
+            break
+        alive = new_alive
+    else:
+        edges = edges_of(alive)
+    ids = -np.ones((la, lb), int)
+    vl = np.argwhere(alive)
+    ids[vl[:, 0], vl[:, 1]] = np.arange(len(vl))
+    e = [(ids[a], ids[b], s) for a, b, s in edges if ids[a] >= 0 and ids[b] >= 0]
+    edges_arr = np.array([[min(x, y), max(x, y)] for x, y, _ in e], int).reshape(-1, 2)
+    sup = np.array([s for _, _, s in e], float)
+    return LineGraph(pts[vl[:, 0], vl[:, 1]].reshape(-1, 2), vl.astype(int), edges_arr, sup)
+
+
+def simple_4_cycles(adjacency: list[set[int]]) -> list[tuple[int, int, int, int]]:
+    """All simple cycles of exactly four vertices, each once, as (a, b, c, d) in cycle order.
+
+    Every cycle a-b-c-d-a is reported once, starting at its smallest vertex a with b < d.
+    """
+    out = []
+    n = len(adjacency)
+    for a in range(n):
+        nb = sorted(x for x in adjacency[a] if x > a)
+        for ib, b in enumerate(nb):
+            for d in nb[ib + 1:]:
+                for c in adjacency[b] & adjacency[d]:
+                    if c > a and c != b and c != d:
+                        out.append((a, b, c, d))
+    return out
+
+
+def logical_coordinates(cells: list[tuple[int, int, int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """(line, column) of modules from their adjacency, per connected component.
+
+    Parameters
+    ----------
+    cells : per module (long_top, short_left, long_bottom, short_right) line indices, where the
+        long lines are sorted top to bottom and the short lines left to right
+
+    Two modules sharing a short-line edge (same long pair, short_right == short_left') are
+    column neighbours; two sharing a long-line edge (same short pair, long_bottom == long_top')
+    are line neighbours. Coordinates are propagated by breadth-first search and shifted so
+    that each component starts at (0, 0) at its top-left.
+
+    Returns
+    -------
+    rc : (N, 2) int (line, column); component : (N,) int component id (largest first)
+    """
+    n = len(cells)
+    by_left = {(lt, lb, sl): k for k, (lt, sl, lb, sr) in enumerate(cells)}
+    by_right = {(lt, lb, sr): k for k, (lt, sl, lb, sr) in enumerate(cells)}
+    by_top = {(sl, sr, lt): k for k, (lt, sl, lb, sr) in enumerate(cells)}
+    by_bottom = {(sl, sr, lb): k for k, (lt, sl, lb, sr) in enumerate(cells)}
+    rc = np.zeros((n, 2), int)
+    comp = -np.ones(n, int)
+    ncomp = 0
+    for start in range(n):
+        if comp[start] >= 0:
+            continue
+        comp[start] = ncomp
+        queue = [start]
+        while queue:
+            k = queue.pop()
+            lt, sl, lb, sr = cells[k]
+            neigh = ((by_left.get((lt, lb, sr)), 0, 1), (by_right.get((lt, lb, sl)), 0, -1),
+                     (by_top.get((sl, sr, lb)), 1, 0), (by_bottom.get((sl, sr, lt)), -1, 0))
+            for k2, dr, dc in neigh:
+                if k2 is not None and comp[k2] < 0:
+                    comp[k2] = ncomp
+                    rc[k2] = rc[k] + (dr, dc)
+                    queue.append(k2)
+        ncomp += 1
+    if n == 0:
+        return rc, comp
+    sizes = np.bincount(comp, minlength=ncomp)
+    order = np.argsort(-sizes, kind="stable")
+    relabel = np.empty(ncomp, int)
+    relabel[order] = np.arange(ncomp)
+    comp = relabel[comp]
+    for c in range(ncomp):
+        m = comp == c
+        rc[m] -= rc[m].min(axis=0)
+    return rc, comp
