@@ -203,3 +203,13 @@ def test_generic_loader_on_another_dataclass():
     o = load_dataclass(Outer, {"name": "a"})
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.name = "b"  # type: ignore[misc]
+
+
+def test_readme_summarises_every_key():
+    readme = (ROOT / "README.md").read_text()
+    lines = readme.splitlines()
+    for key, *_ in iter_keys(MissionConfig):
+        section, short = key.split(".", 1)
+        row = next((ln for ln in lines if ln.startswith(f"| `[{section}]` |")), None)
+        assert row is not None, f"README has no row for [{section}]"
+        assert f"`{short}`" in row, f"README does not mention {key}"
