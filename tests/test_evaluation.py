@@ -81,3 +81,52 @@ def test_stage_stats_and_metrics_document():
     assert m["modules_success"] == 1.0 and m["kalman_mean_err_m"] == pytest.approx(0.2)
     doc = json.loads(json.dumps(json_safe(m), allow_nan=False))
     assert doc["gaps_success"] is None and doc["pnp_mean_err_m"] is None
+
+
+def test_eval_command_scores_a_hand_made_run_folder(tmp_path):
+    import argparse
+
+    from inspector.camera import h20t_wide_1080p
+    from inspector.commands import eval as eval_cmd
+    from inspector.runfolder import RunWriter
+    from inspector.types import Detections, ModuleDetection, Pose
+
+    flight, run = tmp_path / "flight", tmp_path / "run"
+    (flight / "truth").mkdir(parents=True)
+    h20t_wide_1080p().save(flight / "camera.json")
+    r = camera_rotation_from_gimbal(90.0, -30.0)
+    q = Pose(r, np.zeros(3)).q_wxyz
+    truth_rows, vis_rows, gap_rows = [], [], []
+    for f in range(10):
+        truth_rows.append(f"{f},{f / 3:.4f},{f * 0.3:.4f},0,10,{q[0]},{q[1]},{q[2]},{q[3]}")
+        for k in range(3):
+            b = box(100 + 60 * k, 200)
+            vis_rows.append(f"{f},0-0-0-{k}," + ",".join(f"{v:.2f}" for v in b.reshape(-1)))
+        gap_rows.append(f"{f},0,0,1,400.0,250.0")
+    (flight / "truth" / "poses.csv").write_text("frame,t_s,x_m,y_m,z_m,qw,qx,qy,qz\n" + "\n".join(truth_rows) + "\n")
+    (flight / "truth" / "visible.csv").write_text("frame,module_id,u0,v0,u1,v1,u2,v2,u3,v3\n" + "\n".join(vis_rows) + "\n")
+    (flight / "truth" / "gaps.csv").write_text("frame,row,bench_a,bench_b,u_px,v_px\n" + "\n".join(gap_rows) + "\n")
+    with RunWriter(run) as w:
+        for f in range(10):
+            mods = tuple(ModuleDetection(box(101 + 60 * k, 200), (0.0, 0.0), (50.0, 100.0), 0.0, 0.9) for k in range(2))
+            gaps = [{"u_px": 405.0, "v_px": 250.0, "row": 0, "bench_a": 0, "bench_b": 1}] if f % 2 == 0 else []
+            w.detections(f, f / 3, Detections(mods, {"infer": 3.0}), ["0-0-0-0", "0-0-0-2"], gaps=gaps,
+                         extra={"localization": {"status": "pnp", "eps_r_px": 1.0 + 0.1 * f, "th_r_px": 2.0,
+                                                 "eps_d_m": 0.2, "w_pnp": 0.32,
+                                                 "timings_ms": {"pnp": 1.0, "filter": 0.1}}})
+            w.pose(f, f / 3, Pose(r, np.array([f * 0.3 + 0.1, 0.0, 10.0])), "kalman", 1.0, 40)
+            if f < 8:
+                w.pose(f, f / 3, Pose(r, np.array([f * 0.3, 0.2, 10.0])), "pnp", 1.0, 40)
+    args = argparse.Namespace(run=run, flight=flight, th_d=10.0, gap_tol_px=25.0, no_plots=False)
+    assert eval_cmd.run(args) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert set(METRIC_FIELDS) <= set(m)
+    assert m["modules_success"] == pytest.approx(20 / 30)
+    assert m["association_id_accuracy"] == pytest.approx(0.5)  # second detection claims 0-0-0-2, is 0-0-0-1
+    assert m["gaps_success"] == pytest.approx(0.5)
+    assert m["kalman_mean_err_m"] == pytest.approx(0.1, abs=1e-4)
+    assert m["pnp_mean_err_m"] == pytest.approx(0.2, abs=1e-4)
+    assert m["orientation_mean_err_deg"] == pytest.approx(0.0, abs=1e-3)
+    assert m["pnp_valid"] == 1.0 and m["median_eps_r_px"] == pytest.approx(1.45)
+    assert m["stage_ms"]["det_infer"]["median"] == 3.0
+    assert (run / "trajectory_xy.png").stat().st_size > 1000 and (run / "metrics.md").exists()

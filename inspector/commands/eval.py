@@ -1,0 +1,228 @@
+"""`inspector eval RUN [--flight FLIGHT]`: score a run folder against the flight's truth.
+
+Reads the run's poses.csv and detections.jsonl (DESIGN.md) and, from the flight folder
+(`--flight`, else `run.json` key "flight"), truth/poses.csv, truth/visible.csv,
+truth/gaps.csv and camera.json. Writes metrics.json (fields in docs/localization.md),
+metrics.md and trajectory plots (trajectory_xy.png, trajectory_z.png) into the run folder.
+Per-frame localizer diagnostics are read from the optional "localization" object of each
+detections.jsonl line: {"status", "eps_r_px", "eps_d_m", "th_r_px", "w_pnp", "timings_ms"}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+from inspector.errors import FlightFolderError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", type=Path, help="run folder (poses.csv, detections.jsonl)")
+    parser.add_argument("--flight", type=Path, default=None, help="flight folder with truth/ (default: run.json 'flight')")
+    parser.add_argument("--th-d", type=float, default=10.0, help="distance threshold th_d for the eps_d column [m]")
+    parser.add_argument("--gap-tol-px", type=float, default=25.0, help="gap match tolerance [px]")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG trajectory plots")
+
+
+def _read_csv(path: Path) -> list[dict]:
+    try:
+        with open(path, newline="") as fh:
+            return list(csv.DictReader(fh))
+    except FileNotFoundError:
+        raise FlightFolderError(f"{path}: file not found") from None
+
+
+def read_truth_poses(flight: Path):
+    import numpy as np
+
+    from inspector.types import matrix_from_quat_wxyz
+
+    p, r = {}, {}
+    for row in _read_csv(flight / "truth" / "poses.csv"):
+        try:
+            f = int(row["frame"])
+            p[f] = np.array([float(row["x_m"]), float(row["y_m"]), float(row["z_m"])])
+            r[f] = matrix_from_quat_wxyz([float(row[k]) for k in ("qw", "qx", "qy", "qz")])
+        except (KeyError, ValueError) as e:
+            raise FlightFolderError(f"{flight / 'truth' / 'poses.csv'}: bad row {row}: {e}") from None
+    return p, r
+
+
+def read_run_poses(run: Path):
+    import numpy as np
+
+    from inspector.types import matrix_from_quat_wxyz
+
+    out = {"kalman": ({}, {}), "pnp": ({}, {})}
+    eps = {}
+    for row in _read_csv(run / "poses.csv"):
+        src = row.get("source", "")
+        if src not in out:
+            continue
+        f = int(row["frame"])
+        out[src][0][f] = np.array([float(row["x_m"]), float(row["y_m"]), float(row["z_m"])])
+        out[src][1][f] = matrix_from_quat_wxyz([float(row[k]) for k in ("qw", "qx", "qy", "qz")])
+        if src == "pnp":
+            eps[f] = float(row.get("eps_r_px") or "nan")
+    return out, eps
+
+
+def read_detections(run: Path):
+    import numpy as np
+
+    frames, quads, ids, gaps, loc = [], {}, {}, {}, {}
+    path = run / "detections.jsonl"
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise FlightFolderError(f"{path}: file not found") from None
+    for k, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+            f = int(d["frame"])
+        except (json.JSONDecodeError, KeyError, ValueError) as e:
+            raise FlightFolderError(f"{path}: line {k + 1}: {e}") from None
+        frames.append(f)
+        mods = d.get("modules", [])
+        quads[f] = np.array([m["corners_px"] for m in mods], float).reshape(-1, 4, 2)
+        ids[f] = [m.get("module_id") for m in mods]
+        gaps[f] = np.array([[g["u_px"], g["v_px"]] for g in d.get("gaps", [])], float).reshape(-1, 2)
+        lo = dict(d.get("localization", {}))
+        lo.setdefault("timings_ms", {})
+        lo["timings_ms"] = {**{f"det_{a}": b for a, b in d.get("timings_ms", {}).items()}, **lo["timings_ms"]}
+        loc[f] = lo
+    return frames, quads, ids, gaps, loc
+
+
+def read_truth_visible(flight: Path):
+    import numpy as np
+
+    quads: dict[int, list] = {}
+    ids: dict[int, list] = {}
+    for row in _read_csv(flight / "truth" / "visible.csv"):
+        f = int(row["frame"])
+        q = [[float(row[f"u{i}"]), float(row[f"v{i}"])] for i in range(4)]
+        quads.setdefault(f, []).append(q)
+        ids.setdefault(f, []).append(row["module_id"])
+    return {f: np.array(v, float) for f, v in quads.items()}, ids
+
+
+def read_truth_gaps(flight: Path):
+    import numpy as np
+
+    path = flight / "truth" / "gaps.csv"
+    if not path.exists():
+        return None
+    g: dict[int, list] = {}
+    for row in _read_csv(path):
+        g.setdefault(int(row["frame"]), []).append([float(row["u_px"]), float(row["v_px"])])
+    return {f: np.array(v, float) for f, v in g.items()}
+
+
+def evaluate_run(run: Path, flight: Path, th_d_m: float = 10.0, gap_tol_px: float = 25.0) -> dict:
+    """metrics.json document for `run` scored against `flight`'s truth."""
+    import numpy as np
+
+    from inspector.camera import CameraModel
+    from inspector.evaluation import (compute_metrics, orientation_errors_deg, position_errors_m,
+                                      score_detections, score_gaps, stage_stats_ms, summarize_pnp)
+
+    cam = CameraModel.load(flight / "camera.json")
+    frames, dq, dids, dgaps, loc = read_detections(run)
+    poses, eps_csv = read_run_poses(run)
+    tp, tr = read_truth_poses(flight)
+    det = None
+    if (flight / "truth" / "visible.csv").exists():
+        tq, tids = read_truth_visible(flight)
+        det = score_detections(frames, dq, tq, cam.width, cam.height, det_ids=dids, truth_ids=tids)
+    tg = read_truth_gaps(flight)
+    gaps = score_gaps(frames, dgaps, tg, gap_tol_px) if tg is not None else None
+    nan = float("nan")
+    eps_r = [float(loc[f].get("eps_r_px", eps_csv.get(f, nan)) or nan) for f in frames]
+    th_r = [float(loc[f].get("th_r_px", nan) or nan) for f in frames]
+    eps_d = [float(loc[f].get("eps_d_m", nan) or nan) for f in frames]
+    pnp = summarize_pnp(eps_r, th_r, eps_d, th_d_m)
+    kp, kr = poses["kalman"]
+    pp, _ = poses["pnp"]
+    m = compute_metrics(detection=det, gaps=gaps, pnp=pnp, kalman_err_m=position_errors_m(kp, tp),
+                        pnp_err_m=position_errors_m(pp, tp), orientation_err_deg=orientation_errors_deg(kr, tr),
+                        stage_ms=stage_stats_ms([loc[f]["timings_ms"] for f in frames]))
+    m["run"] = str(run)
+    m["flight"] = str(flight)
+    return m
+
+
+def metrics_markdown(m: dict) -> str:
+    def f(v, fmt="{:.3f}"):
+        return "n/a" if v is None or (isinstance(v, float) and v != v) else fmt.format(v)
+
+    lines = [f"# Evaluation of {m.get('run', '')}", "", "| metric | value |", "|---|---|"]
+    for k in ("modules_success", "false_positives_per_frame", "association_id_accuracy", "gaps_success",
+              "pnp_valid", "median_eps_r_px", "eps_r_below_th_r", "eps_d_below_th_d", "mean_eps_d_m",
+              "pnp_mean_err_m", "kalman_mean_err_m", "kalman_p90_err_m", "orientation_mean_err_deg"):
+        lines.append(f"| {k} | {f(m.get(k))} |")
+    lines += ["", "| stage | median ms | p95 ms |", "|---|---|---|"]
+    for k, v in m.get("stage_ms", {}).items():
+        lines.append(f"| {k} | {f(v['median'], '{:.2f}')} | {f(v['p95'], '{:.2f}')} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_trajectories(run: Path, flight: Path) -> list[Path]:
+    """trajectory_xy.png and trajectory_z.png: truth, Kalman, PnP coloured by eps_r."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    poses, eps = read_run_poses(run)
+    tp, _ = read_truth_poses(flight)
+    out = []
+    for name, axes in (("xy", (0, 1)), ("z", (None, 2))):
+        fig, ax = plt.subplots(figsize=(8, 5))
+        for label, dct, style in (("truth", tp, "k-"), ("kalman", poses["kalman"][0], "b-")):
+            fs = sorted(dct)
+            if fs:
+                a = np.array([dct[f] for f in fs])
+                x = a[:, axes[0]] if axes[0] is not None else np.array(fs)
+                ax.plot(x, a[:, axes[1]], style, label=label, lw=1.2)
+        fs = sorted(poses["pnp"][0])
+        if fs:
+            a = np.array([poses["pnp"][0][f] for f in fs])
+            x = a[:, axes[0]] if axes[0] is not None else np.array(fs)
+            sc = ax.scatter(x, a[:, axes[1]], c=[eps.get(f, np.nan) for f in fs], s=8, cmap="viridis", label="PnP")
+            fig.colorbar(sc, ax=ax, label="eps_r [px]")
+        ax.set_xlabel("x [m]" if axes[0] is not None else "frame")
+        ax.set_ylabel("y [m]" if name == "xy" else "z [m]")
+        ax.legend()
+        p = run / f"trajectory_{name}.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        out.append(p)
+    return out
+
+
+def run(args) -> int:
+    from inspector.evaluation import json_safe
+
+    runp: Path = args.run
+    if not runp.is_dir():
+        raise FlightFolderError(f"{runp}: run folder not found")
+    flight = args.flight
+    if flight is None:
+        meta = runp / "run.json"
+        try:
+            flight = Path(json.loads(meta.read_text())["flight"])
+        except (FileNotFoundError, KeyError, json.JSONDecodeError):
+            raise FlightFolderError(f"{meta}: no 'flight' entry; pass --flight FLIGHT") from None
+    m = evaluate_run(runp, flight, args.th_d, args.gap_tol_px)
+    (runp / "metrics.json").write_text(json.dumps(json_safe(m), indent=2, allow_nan=False))
+    (runp / "metrics.md").write_text(metrics_markdown(m))
+    if not args.no_plots:
+        plot_trajectories(runp, flight)
+    print(metrics_markdown(m))
+    return 0
