@@ -119,3 +119,22 @@ def test_check_row_not_in_plant_and_sun_down(tmp_path):
     assert r.returncode == 1
     assert "mission.rows = [7]: row(s) [7] not in the plant" in r.stderr
     assert "the sun is down" in r.stderr
+
+
+def test_bench_runner_writes_machine_info_and_merges(tmp_path):
+    out = tmp_path / "results.json"
+    cmd = [sys.executable, "-m", "bench.run", "--out", str(out)]
+    r = subprocess.run(cmd + ["--only", "plant_a_full_frustum"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    m = doc["machine"]
+    assert m["cpu_count"] >= 1 and m["python"] == ".".join(map(str, sys.version_info[:3]))
+    assert m["numpy"] and m["timestamp"].endswith("+00:00")
+    res = doc["benchmarks"]["plant_a_full_frustum"]["results"]
+    assert res["modules"] == 4974 and 0 < res["visible"] < 4974 and res["median_ms"] > 0
+    doc["benchmarks"]["kept_from_before"] = {"module": "x", "results": {}}
+    out.write_text(json.dumps(doc))
+    r = subprocess.run(cmd + ["--only", "plant_a_full_frustum"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0 and "kept_from_before" in json.loads(out.read_text())["benchmarks"]
+    r = subprocess.run(cmd + ["--only", "no_such_bench"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "no such benchmark" in r.stderr
