@@ -410,7 +410,7 @@ class DetectorSection:
     edge_max_dim_px: int = opt(800, "edge method: longest image side after scaling [px]", min=64)
     preseg: bool = opt(False, "edge method: use the U-Net row-area pre-segmentation")
     preseg_input: tuple[int, int] = opt((400, 225), "pre-segmentation U-Net input (width, height) [px]", min=16)
-    weights_dir: str = opt("", "folder with the ONNX files and manifest.toml; empty = the repository's weights/")
+    weights_dir: str = opt("", "folder with the ONNX files and manifest.toml, relative to this TOML file; empty = $INSPECTOR_WEIGHTS or the repository's weights/")
 
     def problems(self) -> Iterator[tuple[str, str]]:
         if self.yolo_input % 32:
@@ -600,7 +600,8 @@ _MISSION_KEYS = [f.name for f in dataclasses.fields(MissionConfig) if f.name != 
 
 
 def mission_from_dict(data: Mapping[str, Any], source: str | Path = "mission.toml") -> MissionConfig:
-    """Validate a parsed mission TOML and resolve the plant path and name relative to `source`."""
+    """Validate a parsed mission TOML; resolve `mission.plant` and `detector.weights_dir` relative
+    to `source` and default `mission.name` to its stem."""
     src = Path(source)
     if "source" in data:
         raise ConfigError(f"{src}: source = {format_value(data['source'])}: unknown key (known: {', '.join(_MISSION_KEYS)})")
@@ -608,7 +609,10 @@ def mission_from_dict(data: Mapping[str, Any], source: str | Path = "mission.tom
     m = cfg.mission
     plant = m.plant if m.plant.is_absolute() else (src.parent / m.plant)
     m = dataclasses.replace(m, plant=Path(plant).resolve(), name=m.name or src.stem)
-    return dataclasses.replace(cfg, mission=m, source=src)
+    det = cfg.detector
+    if det.weights_dir and not Path(det.weights_dir).is_absolute():
+        det = dataclasses.replace(det, weights_dir=str((src.parent / det.weights_dir).resolve()))
+    return dataclasses.replace(cfg, mission=m, detector=det, source=src)
 
 
 def load_mission(path: str | Path) -> MissionConfig:

@@ -138,3 +138,30 @@ def test_bench_runner_writes_machine_info_and_merges(tmp_path):
     assert r.returncode == 0 and "kept_from_before" in json.loads(out.read_text())["benchmarks"]
     r = subprocess.run(cmd + ["--only", "no_such_bench"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and "no such benchmark" in r.stderr
+
+
+def test_check_verifies_weights_sha256(tmp_path):
+    import hashlib
+
+    wdir = tmp_path / "w"
+    wdir.mkdir()
+    blob = b"not really onnx, but bytes with a known digest"
+    (wdir / "unet.onnx").write_bytes(blob)
+    digest = hashlib.sha256(blob).hexdigest()
+    (wdir / "manifest.toml").write_text(
+        f'[models.unet]\nfile = "unet.onnx"\nsha256 = "{digest}"\nkind = "unet"\ninput_width = 480\ninput_height = 272\n')
+    mission = tmp_path / "m.toml"
+    mission.write_text(f'[mission]\nplant = "{MISSIONS / "ppa1.geojson"}"\nrows = [1]\n[detector]\nweights_dir = "w"\n')
+    r = _run("check", mission)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "sha256 " + digest[:12] in r.stdout
+    # yolo is not in the manifest
+    mission.write_text(mission.read_text() + 'method = "yolo"\n')
+    r = _run("check", mission)
+    assert r.returncode == 1 and "needs model 'yolo', not in the manifest (have: unet)" in r.stderr
+    # a corrupted file is named
+    mission.write_text(mission.read_text().replace('method = "yolo"\n', ""))
+    (wdir / "unet.onnx").write_bytes(blob + b"!")
+    r = _run("check", mission)
+    assert r.returncode == 1 and str(wdir / "unet.onnx") in r.stderr and "sha256" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -10,13 +10,12 @@ plant, via pysolar). Prints a rich summary; exit 0 when nothing failed, 1 otherw
 from __future__ import annotations
 
 import argparse
-import hashlib
 import math
 import sys
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Literal
 
 from inspector.errors import ConfigError, InspectorError
 
@@ -40,68 +39,44 @@ def configure(parser: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------- individual checks
 
 
-def repo_weights_dir() -> Path:
-    """The repository's weights/ folder (next to the `inspector` package)."""
-    return Path(__file__).resolve().parents[2] / "weights"
+def required_models(method: str, preseg: bool) -> list[str]:
+    """Manifest entries the configured detector needs."""
+    need = {"unet": ["unet"], "yolo": ["yolo"], "edge": []}[method]
+    return need + (["preseg"] if method == "edge" and preseg else [])
 
 
-def _manifest_entries(node: Any, path: str = "") -> Iterator[tuple[str, dict]]:
-    """Every table of the manifest that names a file and its sha256, with its dotted path."""
-    if isinstance(node, dict):
-        if ("file" in node or "path" in node) and "sha256" in node:
-            yield path, node
-        for k, v in node.items():
-            if isinstance(v, (dict, list)):
-                yield from _manifest_entries(v, f"{path}.{k}" if path else k)
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            yield from _manifest_entries(v, f"{path}[{i}]")
+def check_weights(weights_dir: Path, method: str, preseg: bool = False) -> list[CheckResult]:
+    """Verify the manifest: every listed file exists and matches its sha256 (`inspector.weights`);
+    the models the configured detector needs are listed."""
+    from inspector.errors import WeightsError
+    from inspector.weights import load_manifest
 
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def check_weights(weights_dir: Path, method: str) -> list[CheckResult]:
-    """Verify weights/manifest.toml: each listed file exists and matches its sha256."""
-    from inspector.config import read_toml
-
+    need = required_models(method, preseg)
     manifest = weights_dir / "manifest.toml"
-    if not manifest.exists():
-        status: Status = "warn" if method in ("unet", "yolo") else "ok"
+    if not manifest.is_file():
+        status: Status = "warn" if need else "ok"
         return [CheckResult("weights", status, f"no weights yet ({manifest} does not exist)")]
     try:
-        doc = read_toml(manifest)
-    except ConfigError as e:
+        man = load_manifest(manifest)
+    except WeightsError as e:
         return [CheckResult("weights", "fail", str(e))]
-    entries = list(_manifest_entries(doc))
-    if not entries:
-        return [CheckResult("weights", "fail", f"{manifest}: lists no files (tables with file and sha256)")]
     out = []
-    names = []
-    for key, entry in entries:
-        rel = entry.get("file", entry.get("path"))
-        want = entry.get("sha256")
-        if not isinstance(rel, str) or not isinstance(want, str):
-            out.append(CheckResult(f"weights {key}", "fail", f"{manifest}: {key}.file/sha256 must be strings"))
+    if not man.models:
+        out.append(CheckResult("weights", "fail", f"{manifest}: lists no models"))
+    for name, entry in sorted(man.models.items()):
+        try:
+            path = entry.verify()
+        except WeightsError as e:
+            out.append(CheckResult(f"weights {name}", "fail", str(e)))
             continue
-        f = (manifest.parent / rel)
-        names.append(f"{key} {rel}")
-        if not f.is_file():
-            out.append(CheckResult(f"weights {key}", "fail", f"{f}: listed in {manifest.name} but missing"))
-            continue
-        got = sha256_file(f)
-        if got != want.lower():
-            out.append(CheckResult(f"weights {key}", "fail",
-                                   f"{f}: sha256 {got[:12]}... does not match the manifest ({want[:12]}...)"))
-        else:
-            out.append(CheckResult(f"weights {key}", "ok", f"{rel} sha256 {got[:12]}... ({f.stat().st_size / 1e6:.2f} MB)"))
-    if method in ("unet", "yolo") and not any(method in n for n in names):
-        out.append(CheckResult("weights", "warn", f"detector.method = {method!r} but no manifest entry names it"))
+        out.append(CheckResult(f"weights {name}", "ok",
+                               f"{path.name}: sha256 {entry.sha256[:12]}... matches, {entry.kind} "
+                               f"{entry.input_width}x{entry.input_height}, {path.stat().st_size / 1e6:.2f} MB"))
+    for name in need:
+        if name not in man.models:
+            out.append(CheckResult("weights", "fail", f"{manifest}: detector.method = {method!r} needs model "
+                                                      f"{name!r}, not in the manifest (have: "
+                                                      f"{', '.join(sorted(man.models)) or 'none'})"))
     return out
 
 
@@ -184,10 +159,10 @@ def collect(mission_path: Path, time_override: str | None = None) -> tuple[list[
     except InspectorError as e:
         results.append(CheckResult("camera", "fail", str(e)))
 
-    weights_dir = Path(cfg.detector.weights_dir) if cfg.detector.weights_dir else repo_weights_dir()
-    if cfg.detector.weights_dir and not weights_dir.is_absolute():
-        weights_dir = (mission_path.parent / weights_dir).resolve()
-    results += check_weights(weights_dir, cfg.detector.method)
+    from inspector.weights import default_weights_dir
+
+    weights_dir = Path(cfg.detector.weights_dir) if cfg.detector.weights_dir else default_weights_dir()
+    results += check_weights(weights_dir, cfg.detector.method, cfg.detector.preseg)
 
     when = cfg.mission.time
     if time_override is not None:
