@@ -11,12 +11,16 @@ import numpy as np
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 
 
-def _times_s(fn, repeat: int) -> list[float]:
+def _times_s(fn, repeat: int, cpu: list[float] | None = None) -> list[float]:
+    """Wall times [s] of `repeat` calls; the process CPU times go to `cpu` when given (on a shared
+    machine the CPU time shows the cost without the waiting for a core)."""
     out = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return out
 
 
@@ -26,11 +30,12 @@ def plant_a_full_load(repeat: int = 9) -> dict:
 
     path = MISSIONS / "plant_a_full.geojson"
     plant = load_plant(path)
-    t = _times_s(lambda: load_plant(path), repeat)
+    cpu: list[float] = []
+    t = _times_s(lambda: load_plant(path), repeat, cpu)
     med = statistics.median(t)
     return {"modules": len(plant), "file_mb": round(path.stat().st_size / 1e6, 3), "repeat": repeat,
             "median_s": round(med, 4), "min_s": round(min(t), 4), "max_s": round(max(t), 4),
-            "target_s": 0.2, "meets_target": med < 0.2}
+            "cpu_median_s": round(statistics.median(cpu), 4), "target_s": 0.2, "meets_target": med < 0.2}
 
 
 def geodesy_throughput(n: int = 200_000, repeat: int = 5) -> dict:
