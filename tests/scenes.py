@@ -52,20 +52,21 @@ def flight_poses(plant: Plant, row: int, start_m: float, step_m: float, n_frames
 
     start_m is the along-row distance from the row start (left end, col 0 of bench 0) at frame 0
     (negative = before the row); direction +1 flies towards increasing columns, -1 backwards.
-    wobble_deg adds a small random gimbal jitter (deg) to the viewing target.
+    wobble_deg is the amplitude of a smooth gimbal sway of the viewing direction [deg].
     """
     a, b = row_chain_m(plant, row)
     axis = (b - a) / np.linalg.norm(b - a)
     n = plant.row_normal(row)
-    rng = np.random.default_rng(seed)
+    ph = np.random.default_rng(seed).uniform(0, 2 * np.pi, 4)
     poses = []
     for i in range(n_frames):
         s = start_m + direction * i * step_m
         target = a + axis * s
         cam_c = target + n * standoff_m + np.cross(n, axis) * lateral_m
-        if wobble_deg:
-            jitter = rng.normal(0.0, np.radians(wobble_deg) * standoff_m, 3)
-            target = target + jitter
+        if wobble_deg:  # smooth gimbal sway (two incommensurate sinusoids per axis)
+            amp = np.radians(wobble_deg) * standoff_m
+            target = target + amp * np.array([np.sin(0.31 * i + ph[0]) + 0.5 * np.sin(0.73 * i + ph[1]),
+                                              np.sin(0.27 * i + ph[2]), np.sin(0.41 * i + ph[3])])
         poses.append(look_at(cam_c, target))
     return poses
 
@@ -144,17 +145,23 @@ def order_corners(pts: np.ndarray) -> np.ndarray:
 
 def detections_from_truth(tf: TruthFrame, rng: np.random.Generator, noise_px: float = 0.8,
                           drop_p: float = 0.0, n_false: int = 0, cam: CameraModel | None = None,
-                          include_partial: bool = True, corners_exact: bool = False) -> list[ModuleDetection]:
-    """Detector-like output from truth: noisy quads, random drops, false positives, border-cut modules."""
-    dets = []
-    for q in tf.visible_px:
+                          include_partial: bool = True, corners_exact: bool = False,
+                          return_truth: bool = False):
+    """Detector-like output from truth: noisy quads, random drops, false positives, border-cut modules.
+
+    With return_truth, also the plant module index of every detection (-1 for false positives).
+    """
+    dets, truth = [], []
+    for i, q in zip(tf.visible_idx, tf.visible_px):
         if drop_p and rng.random() < drop_p:
             continue
         qn = q + rng.normal(0.0, noise_px, q.shape)
         dets.append(detection_from_polygon(qn, float(rng.uniform(0.85, 1.0)), corners=qn if corners_exact else None))
+        truth.append(int(i))
     if include_partial:
-        for poly in tf.partial_px:
+        for i, poly in zip(tf.partial_idx, tf.partial_px):
             dets.append(detection_from_polygon(poly + rng.normal(0.0, noise_px, poly.shape), 0.9))
+            truth.append(int(i))
     if n_false and len(tf.visible_px):
         sizes = np.array([np.ptp(q, axis=0) for q in tf.visible_px])
         w, h = np.median(sizes, axis=0)
@@ -167,8 +174,12 @@ def detections_from_truth(tf: TruthFrame, rng: np.random.Generator, noise_px: fl
             box = np.array([[cx - ww / 2, cy - hh / 2], [cx + ww / 2, cy - hh / 2], [cx + ww / 2, cy + hh / 2],
                             [cx - ww / 2, cy + hh / 2]])
             dets.append(detection_from_polygon(box, float(rng.uniform(0.8, 0.9))))
+            truth.append(-1)
     order = rng.permutation(len(dets))
-    return [dets[i] for i in order]
+    out = [dets[i] for i in order]
+    if return_truth:
+        return out, np.array([truth[i] for i in order], int)
+    return out
 
 
 def render(plant: Plant, cam: CameraModel, pose: Pose, seed: int = 0, ground_level: int = 120,
