@@ -421,12 +421,12 @@ class DetectorSection:
 class StructureSection:
     """[structure]: semantic structure inference (paper section "Inference of semantic structure")."""
 
-    border_margin_px: float = opt(2.0, "drop detections within this distance of the image border [px]", min=0.0)
+    border_margin_px: float = opt(1.0, "drop detections within this distance of the image border [px]", min=0.0)
     max_overlap: float = opt(0.2, "drop detections overlapping another by more than this fraction [-]",
                              min=0.0, max=1.0)
     size_percentile: float = opt(75.0, "percentile of the detection sizes giving the representative box [%]",
                                  min=0.0, max=100.0)
-    size_divergence: float = opt(0.3, "accepted relative deviation of a box from the representative size [-]",
+    size_divergence: float = opt(0.4, "accepted relative deviation of a box from the representative size [-]",
                                  gt=0.0, max=1.0)
     ransac_residual_frac: float = opt(0.2, "RANSAC line residual as a fraction of the representative height [-]",
                                       gt=0.0, max=1.0)
@@ -468,7 +468,7 @@ class PlannerSection:
                                     gt=0.0, lt=90.0)
     glare_margin_deg: float = opt(10.0, "minimum angle between line of sight and the specular direction [deg]",
                                   min=0.0, lt=90.0)
-    shadow_margin_deg: float = opt(5.0, "minimum angle between line of sight and the sun direction, "
+    shadow_margin_deg: float = opt(10.0, "minimum angle between line of sight and the sun direction, "
                                         "keeps the vehicle's shadow off the row [deg]", min=0.0, lt=90.0)
     min_sun_elevation_deg: float = opt(10.0, "refuse to plan with the sun lower than this [deg]",
                                        min=-90.0, max=90.0)
@@ -513,14 +513,20 @@ class GuidanceSection:
 class SafetySection:
     """[safety]: failsafes of the application (on top of PX4's own)."""
 
-    pose_timeout_s: float = opt(1.0, "vision pose older than this counts as lost [s]", gt=0.0)
-    vision_loss: Literal["hold_then_gnss", "rtl"] = opt("hold_then_gnss",
-                                                        "on vision loss: hold and reacquire, then continue on GNSS; "
-                                                        "or return to launch")
-    vision_reacquire_s: float = opt(5.0, "how long to hold and reacquire before the vision-loss action [s]", min=0.0)
-    battery_rtl_pct: float = opt(25.0, "return to launch below this battery level [%]", min=0.0, max=100.0)
+    pose_timeout_s: float = opt(1.5, "vision pose older than this counts as lost [s]", gt=0.0)
+    camera_timeout_s: float = opt(1.5, "no camera frame for this long counts as a camera stall [s]", gt=0.0)
+    telemetry_timeout_s: float = opt(2.0, "no telemetry for this long counts as a telemetry stall [s]", gt=0.0)
+    vision_loss_action: Literal["hold_then_gnss", "rtl"] = opt(
+        "hold_then_gnss", "on vision loss: hold and reacquire, then continue on GNSS; or return to launch")
+    vision_loss_hold_s: float = opt(4.0, "how long to hold and reacquire before the vision-loss action [s]", min=0.0)
+    battery_rtl_pct: float = opt(20.0, "return to launch below this battery level [%]", min=0.0, max=100.0)
+    battery_land_pct: float = opt(8.0, "land where it is below this battery level [%]", min=0.0, max=100.0)
     link_loss_s: float = opt(3.0, "MAVLink silence that counts as link loss [s]", gt=0.0)
     loop_stall_s: float = opt(0.5, "an application loop silent this long triggers hold [s]", gt=0.0)
+
+    def problems(self) -> Iterator[tuple[str, str]]:
+        if self.battery_land_pct > self.battery_rtl_pct:
+            yield "battery_land_pct", f"exceeds battery_rtl_pct = {self.battery_rtl_pct:g}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -686,7 +692,8 @@ def markdown_reference() -> str:
     lines += ["", "Cross-field rules: `camera.processing_fps <= camera.fps`; "
                   "`planner.max_speed_m_s <= planner.max_move_per_frame_m * camera.processing_fps`; "
                   "`planner.standoff_min_m <= planner.standoff_m <= planner.standoff_max_m` (when set); "
-                  "`planner.min_height_m < planner.max_height_m`; `mission.rows` without repeats.", ""]
+                  "`planner.min_height_m < planner.max_height_m`; `safety.battery_land_pct <= safety.battery_rtl_pct`; "
+                  "`mission.rows` without repeats.", ""]
     return "\n".join(lines)
 
 

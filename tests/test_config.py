@@ -96,6 +96,8 @@ def test_wrong_types_are_rejected(tmp_path, body, expect):
      "planner.geofence_polygon = [[14.4, 50.1], [14.5, 50.1]]: needs at least 3 vertices"),
     ("[detector]\nyolo_input = 650\n", "detector.yolo_input = 650: must be a multiple of 32"),
     ("rows = [1, 1]\n", "mission.rows = [1, 1]: lists a row twice"),
+    ("[safety]\nbattery_rtl_pct = 10\nbattery_land_pct = 15\n", "safety.battery_land_pct = 15.0: exceeds battery_rtl_pct = 10"),
+    ("[safety]\nvision_loss_action = \"land\"\n", 'safety.vision_loss_action = "land": must be one of "hold_then_gnss", "rtl"'),
 ])
 def test_out_of_range_values_are_rejected(tmp_path, body, expect):
     assert error_of(tmp_path, body).startswith(expect)
