@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from pathlib import Path
 from datetime import datetime, timedelta, timezone
 
 import numpy as np
@@ -357,3 +358,31 @@ def test_plan_geojson_round_trip_and_png(tmp_path):
         (tmp_path / "bad.geojson").write_text(json.dumps({"type": "FeatureCollection", "features": []}))
         read_plan(tmp_path / "bad.geojson")
     assert plan_to_geojson(plan)["plan"]["params"]["geofence_polygon"] == [list(p) for p in wide]
+
+
+def test_row_windows_agree_with_planning_inside_and_outside():
+    plant = make_plant(rows=1, benches=(10,))
+    params = PlannerParams(min_irradiance_w_m2=600.0)
+    plan = plan_mission(plant, PINHOLE, NOON, params)
+    assert plan.ok and plan.valid_window is not None and plan.valid_window.contains(NOON)
+    (row, windows), = plan.row_windows
+    w = next(x for x in windows if x.contains(NOON))
+    assert plan.valid_window == w
+    assert plan_mission(plant, PINHOLE, w.start + timedelta(minutes=5), params).ok
+    assert plan_mission(plant, PINHOLE, w.end - timedelta(minutes=15), params).ok
+    before = plan_mission(plant, PINHOLE, w.start - timedelta(minutes=15), params)
+    assert not before.ok and before.refusals[0].window == w and before.suggested_window == w
+
+
+def test_params_from_the_mission_config():
+    from inspector.config import load_mission
+    from inspector.mission.planner import planner_params_from_mission
+
+    path = Path(__file__).resolve().parents[1] / "missions" / "ppa1.toml"
+    if not path.exists():
+        pytest.skip("missions/ppa1.toml is not in the repository yet")
+    cfg = load_mission(path)
+    p = planner_params_from_mission(cfg)
+    assert p.standoff_m == cfg.planner.standoff_m == 12.0
+    assert p.max_speed_m_s == cfg.planner.max_speed_m_s and p.processing_fps == cfg.camera.processing_fps
+    assert p.geofence_radius_m == cfg.planner.geofence_radius_m and p.glare_margin_deg == cfg.planner.glare_margin_deg
