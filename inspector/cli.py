@@ -129,6 +129,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"error: {e}", file=sys.stderr)
         return EXIT_ERROR
+    except ModuleNotFoundError as e:  # an optional dependency (e.g. torch for `train`) is absent
+        if verbose:
+            traceback.print_exc()
+        hint = " (a part of inspector that has not landed yet)" if (e.name or "").startswith("inspector") else \
+            " (install it, e.g. pip install -e '.[train]' for training)"
+        print(f"error: Python module {e.name!r} is not installed{hint}", file=sys.stderr)
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -25,6 +25,8 @@ def run(args):
         raise ConfigError("x.toml: camera.fps = -3: must be > 0")
     if args.what == "ctrl-c":
         raise KeyboardInterrupt
+    if args.what == "torch":
+        import h1_surely_not_installed_module  # noqa: F401
     print("ran", args.what, args.verbose)
     return 0
 '''
@@ -70,6 +72,13 @@ def test_inspector_error_is_one_line_without_traceback(fake_command, capsys):
 
 def test_ctrl_c_exits_130(fake_command, capsys):
     assert cli.main(["fake", "ctrl-c"]) == 130
+
+
+def test_missing_optional_dependency_is_one_line(fake_command, capsys):
+    assert cli.main(["fake", "torch"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: Python module 'h1_surely_not_installed_module' is not installed")
+    assert "Traceback" not in err
 
 
 def test_usage_errors_exit_2(fake_command, capsys):

@@ -158,6 +158,9 @@ def collect(mission_path: Path, time_override: str | None = None) -> tuple[list[
                             f"{cfg.planner.max_speed_m_s / cfg.camera.processing_fps:.2f} m per processed frame"))
     except InspectorError as e:
         results.append(CheckResult("camera", "fail", str(e)))
+    if cfg.mission.camera != "rgb":
+        results.append(CheckResult("thermal", "warn", f"mission.camera = {cfg.mission.camera!r}: the thermal camera "
+                                                      "is not checked here yet"))
 
     from inspector.weights import default_weights_dir
 
