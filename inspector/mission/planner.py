@@ -140,8 +140,8 @@ class PlannerParams:
             raise bad("standoff_min_m", f"exceeds standoff_max_m = {self.standoff_max_m}")
         if not (0 < self.bench_fill_max <= 1):
             raise bad("bench_fill_max", "must be in (0, 1]")
-        if not (-10 <= self.min_sun_elevation_deg < 90):
-            raise bad("min_sun_elevation_deg", "must be in [-10, 90)")
+        if not (-90 <= self.min_sun_elevation_deg < 90):
+            raise bad("min_sun_elevation_deg", "must be in [-90, 90)")
         if self.min_height_m >= self.max_height_m:
             raise bad("min_height_m", f"must be < max_height_m = {self.max_height_m}")
         if self.geofence_polygon and (len(self.geofence_polygon) < 3 or any(len(p) != 2 for p in self.geofence_polygon)):
