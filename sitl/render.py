@@ -508,6 +508,7 @@ class Renderer:
                 cv2.fillConvexPoly(row_c, np.round(quads[ci] * 16).astype(np.int32), 255, cv2.LINE_8, shift=4)
                 for i in self._chunks[ci].modules:
                     cv2.fillConvexPoly(inst_c, np.round(mod_px[i] * 16).astype(np.int32), int(i) + 1, cv2.LINE_8, shift=4)
+            row_c[inst_c > 0] = 255  # the union of module quads is always inside the row area
             mx, my = self._map_f
             inst = cv2.remap(inst_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             rows = cv2.remap(row_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -255,19 +255,19 @@ class GnssErrorModel:
             raise ValueError("t_s, true_enu_m and true_vel_enu_m_s must have the same length")
         if t.size > 1 and np.any(np.diff(t) < 0):
             raise ValueError("t_s must be non-decreasing")
-        rng = np.random.default_rng([self.seed, 0x6E56])
+        # independent streams so a shorter log is a prefix of a longer one (same seed, same times)
+        g_walk, g_white, g_vel, g_drop = (np.random.default_rng([self.seed, 0x6E56, k]) for k in range(4))
         dt = np.diff(t, prepend=t[0] if t.size else 0.0)
-        walk = np.cumsum(rng.normal(0.0, 1.0, (t.size, 3)) * (self.walk_m_sqrt_s * np.sqrt(dt))[:, None], axis=0)
+        walk = np.cumsum(g_walk.normal(0.0, 1.0, (t.size, 3)) * (self.walk_m_sqrt_s * np.sqrt(dt))[:, None], axis=0)
         walk[:, 2] *= 1.5
-        white = rng.normal(0.0, 1.0, (t.size, 3)) * self.white_sigma_m
+        white = g_white.normal(0.0, 1.0, (t.size, 3)) * self.white_sigma_m
         meas = p + self.bias_m + walk + white
-        vel = v + rng.normal(0.0, self.vel_sigma_m_s, (t.size, 3)) * np.array([1.0, 1.0, 1.5])
+        vel = v + g_vel.normal(0.0, self.vel_sigma_m_s, (t.size, 3)) * np.array([1.0, 1.0, 1.5])
         valid = np.ones(t.size, bool)
         if self.dropout_rate_hz > 0 and t.size:
-            span = t[-1] - t[0]
-            n_drop = rng.poisson(self.dropout_rate_hz * span)
-            for start in rng.uniform(t[0], t[-1], n_drop):
-                valid &= ~((t >= start) & (t < start + self.dropout_duration_s))
+            starts = g_drop.random(t.size) < self.dropout_rate_hz * dt
+            for t0 in t[starts]:
+                valid &= ~((t >= t0) & (t < t0 + self.dropout_duration_s))
         meas[~valid] = np.nan
         vel[~valid] = np.nan
         return GnssFixes(t, meas, vel, valid)
