@@ -88,10 +88,10 @@ def yaw_ned_deg_to_enu_rad(yaw_deg: float) -> float:
 
 
 def wrap_angle_rad(a):
-    """Wrap to (-pi, pi]."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    """Wrap to (-pi, pi] (pi stays pi, -pi becomes pi)."""
+    return np.pi - (np.pi - np.asarray(a)) % (2 * np.pi)
 
 
 def wrap_angle_deg(a):
-    """Wrap to (-180, 180]."""
-    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+    """Wrap to (-180, 180] (180 stays 180, -180 becomes 180)."""
+    return 180.0 - (180.0 - np.asarray(a)) % 360.0

@@ -359,53 +359,51 @@ def plant_from_geojson(doc, source: str = "plant.geojson", rect_tol: float = 0.0
     info = PlantInfo(name, float(origin[0]), float(origin[1]), float(origin[2]))
     frame = LocalFrame(info.origin_lon_deg, info.origin_lat_deg, info.origin_h_m)
 
+    # Fast path: one tight loop with inline type checks and one numpy conversion of all rings.
+    # Only when something is wrong does the detailed per-feature checker run, to name the
+    # feature and the field (so a valid 5000-module plant loads in ~0.1 s).
     props_list = []
-    rings = np.empty((len(feats), 4, 3))
+    ring_list = []
     seen: dict[str, int] = {}
+    _int, _str, _fl = int, str, float
     for i, f in enumerate(feats):
-        where = f"{source}: feature {i}"
-        if not isinstance(f, dict) or f.get("type") != "Feature":
-            raise PlantFileError(f"{where}: not a GeoJSON Feature")
-        pr = f.get("properties")
-        if not isinstance(pr, dict):
-            raise PlantFileError(f"{where}: properties missing")
-        if isinstance(pr.get("id"), str):
-            where = f"{where} (id {pr['id']})"
-        for key, typ in _REQUIRED_PROPS.items():
-            if key not in pr:
-                raise PlantFileError(f"{where}: properties.{key} is missing")
-            v = pr[key]
-            if typ is str and not isinstance(v, str):
-                raise PlantFileError(f"{where}: properties.{key} = {v!r} is not a string")
-            if typ is int and not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
-                raise PlantFileError(f"{where}: properties.{key} = {v!r} is not a non-negative integer")
-            if typ is float and not _num(v):
-                raise PlantFileError(f"{where}: properties.{key} = {v!r} is not a number")
-        if pr["width_m"] <= 0 or pr["height_m"] <= 0:
-            raise PlantFileError(f"{where}: width_m/height_m must be > 0 (got {pr['width_m']}, {pr['height_m']})")
-        if not (0 <= pr["tilt_deg"] <= 90):
-            raise PlantFileError(f"{where}: properties.tilt_deg = {pr['tilt_deg']} is outside [0, 90]")
-        expect = module_id(pr["row"], pr["bench"], pr["line"], pr["col"])
-        if pr["id"] != expect:
-            raise PlantFileError(f"{where}: properties.id = {pr['id']!r} does not match row/bench/line/col ({expect!r})")
-        if pr["id"] in seen:
-            raise PlantFileError(f"{where}: duplicate id {pr['id']!r} (also feature {seen[pr['id']]})")
-        seen[pr["id"]] = i
-        if "type" in pr and not isinstance(pr["type"], str):
-            raise PlantFileError(f"{where}: properties.type = {pr['type']!r} is not a string")
-        g = f.get("geometry")
-        if not isinstance(g, dict) or g.get("type") != "Polygon":
-            raise PlantFileError(f"{where}: geometry must be a Polygon")
-        coords = g.get("coordinates")
-        if not (isinstance(coords, list) and coords and isinstance(coords[0], list)):
-            raise PlantFileError(f"{where}: geometry.coordinates must hold one ring")
-        ring = coords[0]
-        if len(ring) != 5 or not all(isinstance(q, list) and len(q) == 3 and all(_num(v) for v in q) for q in ring):
-            raise PlantFileError(f"{where}: geometry.coordinates[0] must be 5 positions [lon, lat, h_m] (closed ring of 4 corners)")
-        if ring[0] != ring[4]:
-            raise PlantFileError(f"{where}: geometry.coordinates[0] is not closed (first != last position)")
-        rings[i] = ring[:4]
+        try:
+            pr = f["properties"]
+            g = f["geometry"]
+            mid, r, b, l, c = pr["id"], pr["row"], pr["bench"], pr["line"], pr["col"]
+            t, az, w, h = pr["tilt_deg"], pr["azimuth_deg"], pr["width_m"], pr["height_m"]
+            ok = (f["type"] == "Feature" and g["type"] == "Polygon" and type(mid) is _str
+                  and type(r) is _int and type(b) is _int and type(l) is _int and type(c) is _int
+                  and r >= 0 and b >= 0 and l >= 0 and c >= 0
+                  and type(t) in (_int, _fl) and type(az) in (_int, _fl) and type(w) in (_int, _fl) and type(h) in (_int, _fl)
+                  and w > 0 and h > 0 and 0 <= t <= 90 and mid == f"{r}-{b}-{l}-{c}" and mid not in seen
+                  and type(pr.get("type", "")) is _str)
+            ring = g["coordinates"][0]
+        except (TypeError, KeyError, IndexError):
+            ok = False
+        if not ok:
+            _check_feature(i, f, source, seen)  # raises with the precise message
+        seen[mid] = i
         props_list.append(pr)
+        ring_list.append(ring)
+    try:
+        ring_arr = np.array(ring_list, dtype=float)
+        ring_ok = ring_arr.shape == (len(feats), 5, 3) and bool(np.isfinite(ring_arr).all())
+    except (TypeError, ValueError):
+        ring_ok = False
+    if not ring_ok:
+        for i, f in enumerate(feats):
+            _check_ring(i, f, source)
+        raise PlantFileError(f"{source}: geometry coordinates are malformed")  # pragma: no cover
+    unclosed = np.flatnonzero((ring_arr[:, 0] != ring_arr[:, 4]).any(axis=1))
+    if unclosed.size:
+        _check_ring(int(unclosed[0]), feats[int(unclosed[0])], source)
+    for key in ("tilt_deg", "azimuth_deg", "width_m", "height_m"):
+        vals = np.array([pr[key] for pr in props_list], float)
+        bad_v = np.flatnonzero(~np.isfinite(vals))
+        if bad_v.size:
+            _check_feature(int(bad_v[0]), feats[int(bad_v[0])], source, {})
+    rings = ring_arr[:, :4]
 
     enu = frame.to_enu(rings[..., 0], rings[..., 1], rings[..., 2])  # (N, 4, 3)
     # Rectangularity: opposite sides equal to width/height, right angles.
@@ -433,6 +431,57 @@ def plant_from_geojson(doc, source: str = "plant.geojson", rect_tol: float = 0.0
         for i, pr in enumerate(props_list)
     ]
     return Plant(info, mods)
+
+
+def _check_feature(i: int, f, source: str, seen: dict[str, int]) -> None:
+    """Detailed validation of one feature's type and properties; raises naming feature and field."""
+    where = f"{source}: feature {i}"
+    if not isinstance(f, dict) or f.get("type") != "Feature":
+        raise PlantFileError(f"{where}: not a GeoJSON Feature")
+    pr = f.get("properties")
+    if not isinstance(pr, dict):
+        raise PlantFileError(f"{where}: properties missing")
+    if isinstance(pr.get("id"), str):
+        where = f"{where} (id {pr['id']})"
+    for key, typ in _REQUIRED_PROPS.items():
+        if key not in pr:
+            raise PlantFileError(f"{where}: properties.{key} is missing")
+        v = pr[key]
+        if typ is str and not isinstance(v, str):
+            raise PlantFileError(f"{where}: properties.{key} = {v!r} is not a string")
+        if typ is int and not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            raise PlantFileError(f"{where}: properties.{key} = {v!r} is not a non-negative integer")
+        if typ is float and not _num(v):
+            raise PlantFileError(f"{where}: properties.{key} = {v!r} is not a number")
+    if pr["width_m"] <= 0 or pr["height_m"] <= 0:
+        raise PlantFileError(f"{where}: width_m/height_m must be > 0 (got {pr['width_m']}, {pr['height_m']})")
+    if not (0 <= pr["tilt_deg"] <= 90):
+        raise PlantFileError(f"{where}: properties.tilt_deg = {pr['tilt_deg']} is outside [0, 90]")
+    expect = module_id(pr["row"], pr["bench"], pr["line"], pr["col"])
+    if pr["id"] != expect:
+        raise PlantFileError(f"{where}: properties.id = {pr['id']!r} does not match row/bench/line/col ({expect!r})")
+    if pr["id"] in seen:
+        raise PlantFileError(f"{where}: duplicate id {pr['id']!r} (also feature {seen[pr['id']]})")
+    if "type" in pr and not isinstance(pr["type"], str):
+        raise PlantFileError(f"{where}: properties.type = {pr['type']!r} is not a string")
+    _check_ring(i, f, source)
+
+
+def _check_ring(i: int, f, source: str) -> None:
+    """Detailed validation of one feature's Polygon ring; raises naming the feature."""
+    pr = f.get("properties") if isinstance(f, dict) else None
+    where = f"{source}: feature {i}" + (f" (id {pr['id']})" if isinstance(pr, dict) and isinstance(pr.get("id"), str) else "")
+    g = f.get("geometry") if isinstance(f, dict) else None
+    if not isinstance(g, dict) or g.get("type") != "Polygon":
+        raise PlantFileError(f"{where}: geometry must be a Polygon")
+    coords = g.get("coordinates")
+    if not (isinstance(coords, list) and coords and isinstance(coords[0], list)):
+        raise PlantFileError(f"{where}: geometry.coordinates must hold one ring")
+    ring = coords[0]
+    if len(ring) != 5 or not all(isinstance(q, list) and len(q) == 3 and all(_num(v) for v in q) for q in ring):
+        raise PlantFileError(f"{where}: geometry.coordinates[0] must be 5 positions [lon, lat, h_m] (closed ring of 4 corners)")
+    if ring[0] != ring[4]:
+        raise PlantFileError(f"{where}: geometry.coordinates[0] is not closed (first != last position)")
 
 
 def plant_to_geojson(plant: Plant) -> dict:

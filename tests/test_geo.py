@@ -70,3 +70,12 @@ def test_yaw_and_wrap():
     assert float(wrap_angle_deg(350.0)) == pytest.approx(-10.0)
     assert float(wrap_angle_deg(-190.0)) == pytest.approx(170.0)
     assert float(wrap_angle_rad(3 * np.pi / 2)) == pytest.approx(-np.pi / 2)
+
+
+def test_wrap_bounds_are_half_open_as_documented():
+    assert float(wrap_angle_deg(180.0)) == 180.0 and float(wrap_angle_deg(-180.0)) == 180.0
+    assert float(wrap_angle_rad(np.pi)) == pytest.approx(np.pi) and float(wrap_angle_rad(-np.pi)) == pytest.approx(np.pi)
+    a = np.linspace(-1000, 1000, 2001)
+    w = wrap_angle_deg(a)
+    assert (w > -180).all() and (w <= 180).all()
+    assert np.allclose(np.cos(np.radians(w)), np.cos(np.radians(a)))
