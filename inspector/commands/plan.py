@@ -20,7 +20,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("mission", type=Path, help="mission TOML file")
     parser.add_argument("--time", help="plan for this ISO 8601 time with UTC offset (default: mission.time), "
                                        "e.g. 2026-06-21T10:00:00+02:00")
-    parser.add_argument("--out", type=Path, default=Path("."), help="folder for plan.geojson and plan.png")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for plan.geojson and plan.png (default: RUNS_DIR/plans/<mission name>)")
     parser.add_argument("--no-png", action="store_true", help="skip the PNG map")
 
 
@@ -74,7 +75,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{plan.valid_window if plan.valid_window else 'none'}")
     for w in plan.warnings:
         console.print(f"[yellow]warning:[/yellow] {w}")
-    out = Path(args.out)
+    name = cfg.mission.name or Path(args.mission).stem
+    out = Path(args.out) if args.out is not None else Path(cfg.output.runs_dir) / "plans" / name
+    out.mkdir(parents=True, exist_ok=True)
     gj = write_plan(plan, out / "plan.geojson")
     console.print(f"wrote {gj}")
     if not args.no_png:
