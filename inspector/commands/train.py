@@ -28,6 +28,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine may be shared)")
+    parser.add_argument("--crop", default="256x144",
+                        help="unet: random training crops WxH of the 480x272 input, or 'none'")
     parser.add_argument("--max-images", type=int, default=None, help="use at most this many images")
     parser.add_argument("--data-note", default="", help="free text describing the data for the manifest")
     parser.add_argument("--synthetic", type=int, default=0,
@@ -59,8 +61,17 @@ def run(args: argparse.Namespace) -> int:
     from inspector.train.card import write_model_card, write_manifest
     from inspector.train.loop import TrainConfig, train_segmenter
 
+    crop = None
+    if str(args.crop).lower() != "none":
+        try:
+            cw, ch = (int(v) for v in str(args.crop).lower().split("x"))
+        except ValueError:
+            raise InspectorError(f"--crop {args.crop!r}: expected WxH (e.g. 256x144) or none") from None
+        if cw % 16 or ch % 16 or not (16 <= cw <= 480 and 16 <= ch <= 272):
+            raise InspectorError(f"--crop {args.crop}: W and H must be multiples of 16 within 480x272")
+        crop = (cw, ch)
     cfg = TrainConfig(kind=args.kind, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
-                      threads=args.threads, max_images=args.max_images)
+                      threads=args.threads, max_images=args.max_images, crop_wh=crop)
     command = "inspector " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["train"] \
         else f"inspector train {args.kind} --data {data} --out {args.out} --epochs {args.epochs} --seed {args.seed}"
     result = train_segmenter(data, args.out, cfg, command)

@@ -37,6 +37,7 @@ class TrainConfig:
     threads: int = 1  # torch threads: the machine is shared
     val_fraction: float = 0.1
     max_images: int | None = None
+    crop_wh: tuple[int, int] | None = (256, 144)  # random training crops (unet); None = full input
 
 
 def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, command: str,
@@ -81,7 +82,8 @@ def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig,
         te = time.perf_counter()
         for s in range(steps_per_epoch):
             idx = perm[s * cfg.batch:(s + 1) * cfg.batch]
-            batch = [augment(xs[i], ys[i], rng) for i in idx]
+            batch = [augment(*_crop(xs[i], ys[i], cfg.crop_wh if cfg.kind == "unet" else None, rng), rng)
+                     for i in idx]
             xb = to_tensor(np.stack([b[0] for b in batch]))
             yb = torch.from_numpy(np.stack([b[1] for b in batch]))[:, None]
             logits = net(xb)
@@ -116,6 +118,16 @@ def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig,
     return {"onnx": onnx_path, "metrics": metrics, "content_wh": content_wh, "input_wh": input_wh,
             "erode_px": erode_px, "grow_px": grow_px, "n_train": len(tr_files), "n_val": len(val_files),
             "command": command, "config": cfg}
+
+
+def _crop(x: np.ndarray, y: np.ndarray, crop_wh, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Random crop (input px, even offsets so the half-resolution target stays aligned)."""
+    if crop_wh is None:
+        return x, y
+    cw, ch = crop_wh
+    x0 = 2 * int(rng.integers(0, (x.shape[1] - cw) // 2 + 1))
+    y0 = 2 * int(rng.integers(0, (x.shape[0] - ch) // 2 + 1))
+    return x[y0:y0 + ch, x0:x0 + cw], y[y0 // 2:(y0 + ch) // 2, x0 // 2:(x0 + cw) // 2]
 
 
 def _binary_iou(a: np.ndarray, b: np.ndarray) -> float:
