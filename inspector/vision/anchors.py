@@ -44,7 +44,7 @@ class AnchorParams:
     """
 
     hist_bins: int = 16
-    min_hist_dist: float = 0.1
+    min_hist_dist: float = 0.18
     patch_min_width: float = 0.3
     patch_height: float = 0.6
     end_clearance: float = 2.0
@@ -59,7 +59,7 @@ class GapAnchor:
     row_group : index into Structure.rows
     pairs : (line, a, b) per line where it was seen (a, b index Line.members, flight order)
     point_px : gap centre (distorted px) at mid-height of the row group
-    score : the smallest histogram distance over the lines (confidence) [-]; inf without image
+    score : the largest histogram distance over the lines (confidence) [-]; inf without image
     """
 
     row_group: int
@@ -200,8 +200,11 @@ class _LinePatches:
             if 0 <= j < len(sp) and sp[j].kind == "joint":
                 refs.append(self.transition(j, j + 1))
         refs = [r for r in refs if r is not None]
-        if len(refs) < 2:
-            return None
+        if len(refs) < 3:  # no adjacent joint: use the line's mean joint appearance
+            ref, _ = self.joint_reference()
+            if ref is None:
+                return None
+            refs.append(ref)
         return float(min(hist_distance(h, r) for r in refs))
 
     def module_reference(self) -> np.ndarray | None:
@@ -238,40 +241,91 @@ def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = A
             score = sc
         found.setdefault(li_group[cand.line], []).append((cand.line, cand.a, cand.b, score))
     out = []
+    wide_of = {(c.line, c.a): c.wide for c in s.gap_candidates}
     for gi, items in found.items():
-        # merge per-line gaps at the same along-line position
-        ln0 = s.lines[s.rows[gi][0]]
-        along = ln0.direction
-        pos = []
+        # merge per-line gaps whose intervals (facing edge to facing edge) overlap
+        along = s.lines[s.rows[gi][0]].direction
+        spans = []
         for li, a, b, sc in items:
-            ca = np.asarray(s.detections[s.lines[li].members[a]].corners_px, float)
-            cb = np.asarray(s.detections[s.lines[li].members[b]].corners_px, float)
-            pos.append(0.5 * (ca.mean(axis=0) + cb.mean(axis=0)) @ along)
-        w = float(np.median(s.extents_px[list(ln0.members), 0]))
-        order = np.argsort(pos)
+            fa = _facing(np.asarray(s.detections[s.lines[li].members[a]].corners_px, float), along, True)
+            fb = _facing(np.asarray(s.detections[s.lines[li].members[b]].corners_px, float), along, False)
+            spans.append((float(np.mean(fa @ along)), float(np.mean(fb @ along)), fa, fb))
+        order = np.argsort([sp[0] for sp in spans])
         clusters: list[list[int]] = []
         for k in order:
-            if clusters and pos[k] - pos[clusters[-1][-1]] < params.align_tol * w:
+            if clusters and spans[k][0] < max(spans[j][1] for j in clusters[-1]):
                 clusters[-1].append(int(k))
             else:
                 clusters.append([int(k)])
         for cl in clusters:
-            its = [items[k] for k in cl]
-            its.sort(key=lambda it: s.lines[it[0]].offset_px)
-            top, bot = its[0], its[-1]
-            pts = []
-            for (li, a, b, _), row_side in ((top, 0), (bot, 1)):
-                ln = s.lines[li]
-                fa = _facing(np.asarray(s.detections[ln.members[a]].corners_px, float), along, True)
-                fb = _facing(np.asarray(s.detections[ln.members[b]].corners_px, float), along, False)
-                if len(its) == 1:
-                    pts += [fa[0], fa[1], fb[0], fb[1]]
-                else:
-                    pts += [fa[row_side], fb[row_side]]
-            c = np.mean(pts, axis=0)
+            if _contradicted(s, gi, [items[k][0] for k in cl], spans[cl[0]][0], spans[cl[0]][1], along):
+                continue
+            # a "wide" pair (a gap next to a missed module) locates the gap badly: use the
+            # narrow pairs of the cluster when there are any
+            narrow = [k for k in cl if not wide_of.get((items[k][0], items[k][1]), False)]
+            use = sorted(narrow or cl, key=lambda k: s.lines[items[k][0]].offset_px)
+            if len(use) == 1 or not narrow:
+                pts = []
+                offs = [s.lines[j].offset_px for j in s.rows[gi]]
+                nrm = np.array([-along[1], along[0]])
+                if nrm[1] < 0:
+                    nrm = -nrm
+                for k in use:
+                    li, a, b, _ = items[k]
+                    fa, fb = spans[k][2], spans[k][3]
+                    c = np.mean([fa[0], fa[1], fb[0], fb[1]], axis=0)
+                    if not narrow and gray is not None:
+                        c = _locate_in_wide(s, li, a, b, c, along, gray, params)
+                    # a single line's point moves to the mid-height of the row group
+                    pts.append(c + nrm * (0.5 * (min(offs) + max(offs)) - s.lines[li].offset_px))
+                c = np.mean(pts, axis=0)
+            else:
+                top, bot = spans[use[0]], spans[use[-1]]
+                c = np.mean([top[2][0], top[3][0], bot[2][1], bot[3][1]], axis=0)
+            its = [items[k] for k in sorted(cl, key=lambda k: s.lines[items[k][0]].offset_px)]
             out.append(GapAnchor(gi, tuple((li, a, b) for li, a, b, _ in its), (float(c[0]), float(c[1])),
-                                 float(min(it[3] for it in its))))
+                                 float(max(it[3] for it in its))))
     return out
+
+
+def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: float, along: np.ndarray) -> bool:
+    """True when another line of the row group shows a plain joint across [t0, t1]
+    (a bench gap runs through every line of the bench)."""
+    for li in s.rows[gi]:
+        if li in lines_seen:
+            continue
+        ln = s.lines[li]
+        for sp in ln.spacings:
+            if sp.kind != "joint":
+                continue
+            fa = _facing(np.asarray(s.detections[ln.members[sp.i]].corners_px, float), along, True)
+            fb = _facing(np.asarray(s.detections[ln.members[sp.i + 1]].corners_px, float), along, False)
+            a, b = float(np.mean(fa @ along)), float(np.mean(fb @ along))
+            if min(b, t1) - max(a, t0) > -0.5 * max(abs(t1 - t0), 1.0) and a < t1 and b > t0:
+                return True
+    return False
+
+
+def _locate_in_wide(s: Structure, li: int, a: int, b: int, c: np.ndarray, along: np.ndarray, gray: np.ndarray,
+                    params: AnchorParams) -> np.ndarray:
+    """Gap centre inside a wide spacing (a gap next to a missed module): on the side whose
+    patch is least like the modules."""
+    lp = _LinePatches(s, li, gray, params)
+    fa = _facing(lp.corners(a), along, True).mean(axis=0)
+    fb = _facing(lp.corners(b), along, False).mean(axis=0)
+    span = float((fb - fa) @ along)
+    g = max(span - 1.02 * lp.w, 0.1 * lp.w)
+    refs = [r for r in (lp.interior(a), lp.interior(b)) if r is not None]
+    best, best_d = c, -1.0
+    for centre in (fa + along * 0.5 * g, fb - along * 0.5 * g):
+        h = patch_histogram(gray, centre, along, max(0.4 * g, 0.1 * lp.w), 0.5 * params.patch_height * lp.h,
+                            params.hist_bins)
+        if h is None or not refs:
+            continue
+        d = min(hist_distance(h, r) for r in refs)
+        if d > best_d:
+            best, best_d = centre, d
+    return np.asarray(best, float)
 
 
 # --------------------------------------------------------------------------- bench ends
