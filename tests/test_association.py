@@ -1,0 +1,118 @@
+"""Association with the plant model on synthetic flights with neighbouring rows in view."""
+
+import numpy as np
+import pytest
+
+from tests import scenes
+from inspector.vision.association import Associator, AssociationParams, RowChain, pnp_residual_px
+
+
+@pytest.fixture(scope="module")
+def world():
+    return scenes.make_plant(), scenes.small_camera()
+
+
+def fly(plant, cam, start_m, n, direction=1, drop_p=0.04, n_false=2, shift_at=None, use_pose=False,
+        init="any", seed=3, step_m=0.33):
+    """Run the associator along row 1; score every associated detection against truth."""
+    poses = scenes.flight_poses(plant, 1, start_m, step_m, n, standoff_m=16, wobble_deg=0.5, direction=direction)
+    assoc = Associator(plant, cam, 1, AssociationParams(direction=direction, init=init))
+    rng = np.random.default_rng(seed)
+    out = {"ok": 0, "bad": 0, "neighbour": 0, "bad_frames": [], "status": [], "frames": []}
+    for k, pose in enumerate(poses):
+        if shift_at is not None and k == shift_at:
+            assoc.shift_ids(1)
+        tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+        img = scenes.render(plant, cam, pose, seed=k)
+        dets = scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=drop_p, n_false=n_false, cam=cam)
+        a = assoc.update(k, k / 3.0, dets, img, pose if use_pose else None)
+        centres = tf.visible_px.mean(axis=1)
+        bad_here = 0
+        for ad in a.detections:
+            if ad.module_id is None:
+                continue
+            c = np.asarray(ad.detection.center_px)
+            j = int(np.argmin(np.linalg.norm(centres - c, axis=1)))
+            true_id = plant.ids[tf.visible_idx[j]]
+            if true_id == ad.module_id:
+                out["ok"] += 1
+            else:
+                out["bad"] += 1
+                bad_here += 1
+                out["neighbour"] += plant.module(true_id).row != 1
+        if bad_here:
+            out["bad_frames"].append(k)
+        out["status"].append(a.status)
+        out["frames"].append((tf, a))
+    out["repairs"] = assoc.n_repairs
+    return out
+
+
+def _correct(r):
+    return r["ok"] / max(1, r["ok"] + r["bad"])
+
+
+def test_flight_from_the_row_start_with_noise_drops_false_positives(world):
+    plant, cam = world
+    r = fly(plant, cam, -8.0, 45)
+    assert r["ok"] > 700
+    assert _correct(r) >= 0.999
+    assert r["neighbour"] == 0
+    # initialised from the bench end; the output carries centres and world points
+    first = next(i for i, s in enumerate(r["status"]) if s != "uninitialised")
+    tf, a = r["frames"][first]
+    assert a.kind == "center" and a.image_px.shape == (len(a.module_ids), 2) and a.world_m.shape == (len(a.module_ids), 3)
+    assert any(a.anchors.bench_end for _, a in r["frames"][first:first + 4])
+
+
+def test_backward_flight_from_the_row_end(world):
+    plant, cam = world
+    r = fly(plant, cam, 40.0, 30, direction=-1)
+    assert r["ok"] > 300
+    assert _correct(r) >= 0.999
+    assert r["neighbour"] == 0
+
+
+def test_mid_row_start_initialises_at_a_gap(world):
+    plant, cam = world
+    r = fly(plant, cam, 14.0, 30, use_pose=True, init="gap")
+    assert r["status"][0] in ("initialised", "uninitialised")
+    assert "uninitialised" not in r["status"][3:]
+    assert r["ok"] > 500
+    assert _correct(r) >= 0.999
+    assert r["neighbour"] == 0
+    # labelled gaps agree with truth
+    n_true = n_found = 0
+    for tf, a in r["frames"]:
+        for g in tf.gaps:
+            n_true += 1
+            n_found += any(gp.bench_a == g[1] and np.hypot(gp.u_px - g[3], gp.v_px - g[4]) < 8 for gp in a.anchors.gaps)
+    assert n_found / n_true >= 0.9
+
+
+def test_injected_off_by_one_is_detected_and_repaired(world):
+    plant, cam = world
+    r = fly(plant, cam, 3.0, 50, shift_at=10)
+    assert r["repairs"] >= 1
+    # a bench gap is always in view here: the shift is caught in the very frame it is injected
+    assert r["status"][10] == "repaired"
+    assert all(k < 10 or k > 12 for k in r["bad_frames"]) or not r["bad_frames"]
+    assert _correct(r) >= 0.999
+
+
+def test_row_chain_and_pnp_residual(world):
+    plant, cam = world
+    ch = RowChain(plant, 1)
+    assert len(ch) == 30 and ch.boundaries == {9, 19}
+    assert ch.step_ratio(9, 1, 1) == pytest.approx((0.992 + 0.6) / 0.992, rel=1e-3)
+    pose = scenes.flight_poses(plant, 1, 10.0, 0.33, 1, standoff_m=16)[0]
+    from inspector.camera import project_points
+    idx = plant.row_modules(1)
+    px, _ = project_points(cam, pose, plant.centers_m[idx])
+    assert pnp_residual_px(cam, px, plant.centers_m[idx]) < 1e-3
+
+
+def test_bad_params_rejected(world):
+    plant, cam = world
+    with pytest.raises(ValueError, match="direction"):
+        Associator(plant, cam, 1, AssociationParams(direction=0))
