@@ -94,8 +94,9 @@ class ReplayOptions:
 def select_frames(t_s: np.ndarray, fps: float | None, flight_fps: float | None = None) -> np.ndarray:
     """Indices of the frames processed at `fps` (all when None or >= the flight's rate).
 
-    The first frame is kept, then the first frame at or after each further multiple of 1/fps
-    (with a 1 % tolerance so jittered 15 fps stamps give exactly every third frame at 5 fps).
+    The processing instants are t_0 + k / fps; each takes the frame nearest to it (once), so a
+    15 fps stream at 5 fps keeps exactly every third frame even with jittered stamps, and a
+    rate that does not divide the stream keeps frames 1/fps +- one frame period apart.
 
     Parameters
     ----------
@@ -108,14 +109,15 @@ def select_frames(t_s: np.ndarray, fps: float | None, flight_fps: float | None =
         return np.arange(t.size)
     if flight_fps is not None and fps > flight_fps * 1.0001:
         raise ConfigError(f"replay: --fps {fps:g} is above the flight's {flight_fps:g} fps (cannot upsample)")
-    period = 1.0 / fps
-    keep = [0]
-    next_t = t[0] + period
-    for i in range(1, t.size):
-        if t[i] >= next_t - 0.01 * period:
-            keep.append(i)
-            next_t += period * max(1.0, math.floor((t[i] - next_t) / period + 0.01) + 1.0)
-    return np.asarray(keep, int)
+    if flight_fps is not None and fps >= flight_fps * 0.9999:
+        return np.arange(t.size)
+    half_frame = 0.5 * float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    targets = t[0] + np.arange(0.0, t[-1] - t[0] + half_frame + 1e-9, 1.0 / fps)
+    j = np.clip(np.searchsorted(t, targets), 1, t.size - 1) if t.size > 1 else np.zeros(targets.size, int)
+    if t.size > 1:
+        j = np.where(np.abs(t[j - 1] - targets) <= np.abs(t[j] - targets), j - 1, j)
+    _, first = np.unique(j, return_index=True)
+    return j[np.sort(first)].astype(int)
 
 
 def crop_roi(width: int, height: int, crop: float) -> tuple[int, int, int, int]:

@@ -123,6 +123,35 @@ def read_truth_gaps(flight: Path):
     return {f: np.array(v, float) for f, v in g.items()}
 
 
+def read_run_roi(run: Path):
+    """run.json `roi_px` (x0, y0, x1, y1; x1/y1 exclusive) of a cropped replay, or None."""
+    try:
+        roi = json.loads((run / "run.json").read_text()).get("roi_px")
+    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+        return None
+    return None if not roi else tuple(float(v) for v in roi)
+
+
+def _inside(pts, roi):
+    """Mask of points (..., 2) inside roi (x0 <= u <= x1 - 1, y0 <= v <= y1 - 1); all of a quad's axis."""
+    import numpy as np
+
+    p = np.asarray(pts, float)
+    x0, y0, x1, y1 = roi
+    ok = (p[..., 0] >= x0) & (p[..., 0] <= x1 - 1) & (p[..., 1] >= y0) & (p[..., 1] <= y1 - 1)
+    return ok.all(axis=-1) if p.ndim == 3 else ok
+
+
+def restrict_to_roi(quads: dict, ids: dict, roi):
+    """Truth quads / ids of every frame kept only when the quad is fully inside `roi`."""
+    oq, oi = {}, {}
+    for f, q in quads.items():
+        m = _inside(q, roi)
+        oq[f] = q[m]
+        oi[f] = [i for i, k in zip(ids.get(f, []), m) if k]
+    return oq, oi
+
+
 def evaluate_run(run: Path, flight: Path, th_d_m: float = 10.0, gap_tol_px: float = 25.0) -> dict:
     """metrics.json document for `run` scored against `flight`'s truth."""
     import numpy as np
@@ -140,6 +169,14 @@ def evaluate_run(run: Path, flight: Path, th_d_m: float = 10.0, gap_tol_px: floa
         tq, tids = read_truth_visible(flight)
         det = score_detections(frames, dq, tq, cam.width, cam.height, det_ids=dids, truth_ids=tids)
     tg = read_truth_gaps(flight)
+    roi = read_run_roi(run)
+    if roi is not None:
+        # narrow-crop replay (run.json roi_px): only what is fully inside the band was possible
+        if det is not None:
+            tq, tids = restrict_to_roi(tq, tids, roi)
+            det = score_detections(frames, dq, tq, cam.width, cam.height, det_ids=dids, truth_ids=tids)
+        if tg is not None:
+            tg = {f: g[_inside(g, roi)] for f, g in tg.items()}
     gaps = score_gaps(frames, dgaps, tg, gap_tol_px) if tg is not None else None
     nan = float("nan")
     eps_r = [float(loc[f].get("eps_r_px", eps_csv.get(f, nan)) or nan) for f in frames]
