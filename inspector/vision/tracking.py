@@ -36,7 +36,7 @@ class TrackerParams:
     lk_win_px: int = 21
     lk_levels: int = 3
     max_fb_err_px: float = 1.5
-    max_side_px: int = 960
+    max_side_px: int = 640
 
 
 @dataclass(frozen=True, slots=True)
