@@ -68,6 +68,12 @@ class EdgeParams:
     max_lines_per_family : strongest Hough lines kept per family before clustering
     refine_band_px : each Hough line is refitted (TLS) to the edge pixels within this [px]
     cluster_distance_px : Hausdorff distance at which clustering stops [px]
+    segment_gap_px : short segments further apart than this along their direction are never
+        clustered together (column edges of different rows) [px]
+    extent_margin_px : a vertex must lie within this of its short line's segment [px] (< 0:
+        no limit)
+    min_vertex_separation_px : of two vertices closer than this on one long line only the
+        one on the heavier short line is kept [px]
     vp_tol_deg : a line belongs to a vanishing direction when its great circle passes within
         this angle [deg]
     perp_tol_deg : maximum angle between the unconstrained short vanishing direction and the
@@ -81,6 +87,15 @@ class EdgeParams:
     mask_axis_dist : other mask segments are kept when their centroid is within this many
         half-thicknesses of the largest segment's middle axis [-]
     mask_dilate_px : growth of the pre-segmentation mask before masking edges [px]
+    ridge_kernel_px, ridge_rel, ridge_reach_px : frame-band evidence (:func:`frame_ridge_masks`):
+        1D top-hat length [px] (1 disables), relative threshold [-], mask growth [px]
+    module_size_m : (width along the row, height along the slope) of a module [m], or None to
+        output the raw graph cells; with it, each cell is mapped to the module's own corners:
+        a side shared with a neighbour lies on the centre of the dark gap (moved inward by
+        module_gap_m / 2), an outer side on the centre of the bright frame band that Canny sees
+        on both flanks (moved outward by frame_width_m / 2); the shift is projective (the cell
+        homography), so it is exact for a planar module
+    frame_width_m, module_gap_m : aluminium frame width and gap between modules [m]
     """
 
     max_dim_px: int = 800
@@ -100,6 +115,9 @@ class EdgeParams:
     short_weight_min: int = 25
     max_lines_per_family: int = 250
     refine_band_px: float = 5.0
+    segment_gap_px: float = 60.0
+    min_vertex_separation_px: float = 3.0
+    extent_margin_px: float = 8.0
     cluster_distance_px: float = 6.0
     vp_tol_deg: float = 1.0
     perp_tol_deg: float = 3.0
@@ -110,6 +128,12 @@ class EdgeParams:
     neighbour_ratio_max: float = 1.45
     mask_axis_dist: float = 2.0
     mask_dilate_px: int = 4
+    ridge_kernel_px: int = 7
+    ridge_rel: float = 0.35
+    ridge_reach_px: int = 2
+    module_size_m: tuple[float, float] | None = (0.992, 1.956)
+    frame_width_m: float = 0.035
+    module_gap_m: float = 0.02
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -143,6 +167,10 @@ class EdgeParams:
             bad("side_range_px", "must be 0 < min < max")
         if not self.neighbour_ratio_max > 1:
             bad("neighbour_ratio_max", "must be > 1")
+        if self.module_size_m is not None and not (len(self.module_size_m) == 2 and min(self.module_size_m) > 0):
+            bad("module_size_m", "must be (width_m, height_m) > 0 or None")
+        if self.frame_width_m < 0 or self.module_gap_m < 0:
+            bad("frame_width_m", "frame width and module gap must be >= 0")
 
 
 # --------------------------------------------------------------------------- 1. rectify
@@ -328,6 +356,41 @@ def split_edges(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray, normal_rad: f
     return long_map, short_map
 
 
+def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: float,
+                      reach_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where the image has thin bright bands: module frames (and frame-gap-frame bands).
+
+    A white top-hat with a 1D kernel across each family (vertical kernel for the near-
+    horizontal long family, horizontal for the short one) responds to bright structures
+    narrower than the kernel and not to steps (cell-to-cell shading) or wide areas. The
+    threshold is relative (``rel`` x the 99.5th percentile of the response), so light and dark
+    module types are treated alike. The masks are grown by ``reach_px`` to cover the two Canny
+    flanks of a band.
+
+    Returns
+    -------
+    (long_mask, short_mask) uint8 0/255
+    """
+    horizontal_rows = abs(np.cos(normal_rad)) < np.sqrt(0.5)  # long edges nearer horizontal
+    k_across_long = (1, kernel_px) if horizontal_rows else (kernel_px, 1)
+    k_across_short = (kernel_px, 1) if horizontal_rows else (1, kernel_px)
+    out = []
+    for ks in (k_across_long, k_across_short):
+        th = cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, ks))
+        level = max(float(np.percentile(th[::2, ::2], 99.5)) * rel, 8.0)
+        m = np.where(th > level, np.uint8(255), np.uint8(0))
+        if reach_px > 0:
+            m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * reach_px + 1, 2 * reach_px + 1)))
+        out.append(m)
+    return out[0], out[1]
+
+
+def frame_ridge_filter(gray, long_map, short_map, normal_rad, kernel_px, rel, reach_px):
+    """Keep only the edge pixels next to bright frame bands (see frame_ridge_masks)."""
+    lm, sm = frame_ridge_masks(gray, normal_rad, kernel_px, rel, reach_px)
+    return cv2.bitwise_and(long_map, lm), cv2.bitwise_and(short_map, sm)
+
+
 def hough_lines(edge_map: np.ndarray, threshold: int, theta_res_rad: float, max_lines: int,
                 theta_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Standard Hough transform with votes -> (lines (N, 3) normalised, votes (N,)).
@@ -455,10 +518,11 @@ class EdgeResult:
 def _sort_lines(lines: np.ndarray, center: np.ndarray, sign_axis: int) -> np.ndarray:
     """Orient lines so component `sign_axis` of the normal is >= 0, sort by offset at centre."""
     if len(lines) == 0:
-        return lines
+        return lines, np.zeros(0, int)
     l = lines * np.where(lines[:, sign_axis] < 0, -1.0, 1.0)[:, None]
     key = -(l[:, 0] * center[0] + l[:, 1] * center[1] + l[:, 2])
-    return l[np.argsort(key)]
+    order = np.argsort(key)
+    return l[order], order
 
 
 def _quad_size(q: np.ndarray) -> tuple[float, float]:
@@ -542,6 +606,9 @@ class EdgeDetector:
         normal = dominant_normal_angle(edges, dx, dy, np.radians(p.row_angle_deg), np.radians(p.row_angle_tol_deg))
         band = np.radians(p.long_band_deg)
         long_map, short_map = split_edges(edges, dx, dy, normal, band)
+        if p.ridge_kernel_px > 1:
+            long_map, short_map = frame_ridge_filter(blurred, long_map, short_map, normal, p.ridge_kernel_px,
+                                                     p.ridge_rel, p.ridge_reach_px)
         th_res = np.radians(p.hough_theta_deg)
         lo_t, hi_t = normal - band, normal + band
         theta_range = (lo_t, hi_t) if lo_t >= 0 and hi_t <= np.pi else None
@@ -556,16 +623,17 @@ class EdgeDetector:
         l_lines, l_votes = _crossing(l_lines, l_votes, ww, wh)
         s_lines, s_votes, s_seg = _crossing(s_lines, s_votes, ww, wh, s_seg)
         l_cl, l_w, _ = eg.cluster_lines(l_lines, l_votes, ww, wh, p.cluster_distance_px)
-        s_cl, s_w, s_lab = eg.cluster_lines(s_lines, s_votes, ww, wh, p.cluster_distance_px)
+        s_cl, s_w, s_lab = eg.cluster_lines(s_lines, s_votes, ww, wh, p.cluster_distance_px, s_seg,
+                                            p.segment_gap_px)
+        s_ext = _cluster_extents(s_cl, s_seg, s_lab)
         clock.lap("cluster")
         # refit the cluster lines to their edge pixels, then merge lines that met
         lv, lu = np.nonzero(long_map)
         sv, su = np.nonzero(short_map)
-        s_ext = _cluster_extents(s_cl, s_seg, s_lab)
         l_cl, _ = eg.refine_lines(l_cl, np.column_stack([lu, lv]), p.refine_band_px)
         s_cl, _ = eg.refine_lines(s_cl, np.column_stack([su, sv]), p.refine_band_px, s_ext)
-        l_cl, l_w = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
-        s_cl, s_w = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px)
+        l_cl, l_w, _ = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
+        s_cl, s_w, s_ext = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px, s_ext, p.segment_gap_px)
         clock.lap("refine")
 
         k = rect.cam_work.k
@@ -583,19 +651,25 @@ class EdgeDetector:
                 debug["perp_error_deg"] = perp_err
                 if perp_err > p.perp_tol_deg and in_s.sum() >= 3:
                     in_s[:] = False
-            l_cl, s_cl = l_cl[in_l], s_cl[in_s]
+            l_cl, s_cl, s_ext, s_w = l_cl[in_l], s_cl[in_s], s_ext[in_s], s_w[in_s]
         else:
-            l_cl, s_cl = l_cl[:0], s_cl[:0]
+            l_cl, s_cl, s_ext, s_w = l_cl[:0], s_cl[:0], s_ext[:0], s_w[:0]
         centre = np.array([(ww - 1) / 2.0, (wh - 1) / 2.0])
-        l_sorted = _sort_lines(l_cl, centre, 1)
-        s_sorted = _sort_lines(s_cl, centre, 0)
+        l_sorted, _ = _sort_lines(l_cl, centre, 1)
+        s_sorted, s_order = _sort_lines(s_cl, centre, 0)
+        s_ext, s_w = s_ext[s_order], s_w[s_order]
         clock.lap("sphere")
 
         r_near = int(np.floor(p.support_near_px))
         near = cv2.dilate(edges, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_near + 1, 2 * r_near + 1))) \
             if r_near > 0 else edges
         dist = np.where(near > 0, np.float32(0.0), np.float32(np.inf))  # 0 = an edge within support_near_px
-        graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min)
+        if len(s_sorted):
+            s_ext = eg.support_extents(s_sorted, s_ext, near > 0, p.short_max_gap_px + 2.0)
+        graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min,
+                                    short_extents=s_ext if p.extent_margin_px >= 0 else None,
+                                    extent_margin_px=p.extent_margin_px, short_weights=s_w,
+                                    min_separation_px=p.min_vertex_separation_px)
         cycles = eg.simple_4_cycles(graph.adjacency())
         support = {(int(a), int(b)): float(s) for (a, b), s in zip(graph.edges, graph.edge_support)}
         cells, quads, scores, vids = [], [], [], []
@@ -624,6 +698,8 @@ class EdgeDetector:
         scores = [s for s, kk in zip(scores, keep) if kk]
         vids = [v for v, kk in zip(vids, keep) if kk]
         rc, comp = eg.logical_coordinates(cells)
+        if p.module_size_m is not None and quads:
+            quads = module_corners_from_cells(cells, quads, p.module_size_m, p.frame_width_m, p.module_gap_m)
         clock.lap("graph")
 
         # output in distorted full-resolution pixels
@@ -640,7 +716,7 @@ class EdgeDetector:
             for (dr, dc), i in zip(((0, 0), (0, 1), (1, 1), (1, 0)), idx):
                 vert_rc[i] = (r + dr, c + dc)
                 vert_comp[i] = cp
-            q = vert_full[idx]
+            q = work_to_distorted_px(rect, quads[n_mod])
             w_px, h_px = _quad_size(q)
             top = (q[1] - q[0]) + (q[2] - q[3])
             mods.append(ModuleDetection(
@@ -674,13 +750,46 @@ def _cluster_extents(cl: np.ndarray, seg: np.ndarray, labels: np.ndarray) -> np.
     return out
 
 
-def _merge(lines: np.ndarray, weights: np.ndarray, w: int, h: int, dist_px: float):
+def _merge(lines: np.ndarray, weights: np.ndarray, w: int, h: int, dist_px: float,
+           ext: np.ndarray | None = None, max_gap_px: float = 10.0):
     """Second clustering pass after refinement (lines that converged onto one edge)."""
     if len(lines) < 2:
-        return lines, weights
-    lines, weights = _crossing(lines, weights, w, h)
-    cl, cw, _ = eg.cluster_lines(lines, weights, w, h, dist_px)
-    return cl, cw
+        return lines, weights, ext
+    if ext is None:
+        lines, weights = _crossing(lines, weights, w, h)
+        cl, cw, _ = eg.cluster_lines(lines, weights, w, h, dist_px)
+        return cl, cw, None
+    lines, weights, ext = _crossing(lines, weights, w, h, ext)
+    cl, cw, lab = eg.cluster_lines(lines, weights, w, h, dist_px, ext, max_gap_px)
+    return cl, cw, _cluster_extents(cl, ext, lab)
+
+
+def module_corners_from_cells(cells, quads, module_size_m, frame_width_m: float, module_gap_m: float) -> list:
+    """Graph cells -> module corners (see EdgeParams.module_size_m), working pixels.
+
+    Each side moves by a fraction of the module (inward +gap/2 where a neighbouring cell shares
+    the side, outward -frame/2 on outer sides) through the homography of the unit square onto
+    the cell.
+    """
+    w_m, h_m = module_size_m
+    keys_lr = {(c[0], c[2], c[1]) for c in cells}  # (top, bottom, left)
+    keys_rl = {(c[0], c[2], c[3]) for c in cells}  # (top, bottom, right)
+    keys_tb = {(c[1], c[3], c[0]) for c in cells}  # (left, right, top)
+    keys_bt = {(c[1], c[3], c[2]) for c in cells}  # (left, right, bottom)
+    unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], np.float32)
+    inner, outer = 0.5 * module_gap_m, -0.5 * frame_width_m
+    out = []
+    for (lt, sl, lb, sr), q in zip(cells, quads):
+        d_left = inner if (lt, lb, sl) in keys_rl else outer
+        d_right = inner if (lt, lb, sr) in keys_lr else outer
+        d_top = inner if (sl, sr, lt) in keys_bt else outer
+        d_bottom = inner if (sl, sr, lb) in keys_tb else outer
+        s0, s1 = d_left / w_m, 1.0 - d_right / w_m
+        t0, t1 = d_top / h_m, 1.0 - d_bottom / h_m
+        hmg = cv2.getPerspectiveTransform(unit, np.asarray(q, np.float32))
+        st = np.array([[s0, t0], [s1, t0], [s1, t1], [s0, t1]], np.float64).reshape(-1, 1, 2)
+        out.append(cv2.perspectiveTransform(st, hmg).reshape(4, 2))
+    return out
 
 
 def _neighbour_size_filter(cells, quads, ratio_max: float) -> np.ndarray:

@@ -158,14 +158,54 @@ def hausdorff_line_distance(lines: np.ndarray, width: int, height: int) -> np.nd
     return d
 
 
+def segment_gaps(extents: np.ndarray) -> np.ndarray:
+    """Pairwise gap between segments along their common direction [px] (0 when they overlap).
+
+    extents : (N, 2, 2) segment endpoints of near-parallel segments
+    """
+    e = np.asarray(extents, float).reshape(-1, 2, 2)
+    dirs = e[:, 1] - e[:, 0]
+    ref = dirs[np.argmax(np.linalg.norm(dirs, axis=1))]
+    d = (dirs * np.where(dirs @ ref < 0, -1.0, 1.0)[:, None]).sum(axis=0)  # sign-aligned sum
+    d = d / max(np.linalg.norm(d), 1e-12)
+    t = e @ d  # (N, 2)
+    lo, hi = t.min(axis=1), t.max(axis=1)
+    return np.maximum(0.0, np.maximum(lo[:, None], lo[None]) - np.minimum(hi[:, None], hi[None]))
+
+
+def _split_by_gaps(labels: np.ndarray, extents: np.ndarray, max_gap_px: float) -> np.ndarray:
+    """Split each cluster into chains of segments whose gaps along the line are <= max_gap_px."""
+    out = np.empty_like(labels)
+    nxt = 0
+    for k in np.unique(labels):
+        idx = np.flatnonzero(labels == k)
+        e = extents[idx]
+        dirs = e[:, 1] - e[:, 0]
+        ref = dirs[np.argmax(np.linalg.norm(dirs, axis=1))]
+        ref = ref / max(np.linalg.norm(ref), 1e-12)
+        t = e @ ref
+        lo, hi = t.min(axis=1), t.max(axis=1)
+        order = np.argsort(lo)
+        reach = -np.inf
+        for i in order:
+            if lo[i] > reach + max_gap_px:
+                nxt += 1
+            out[idx[i]] = nxt - 1
+            reach = max(reach, hi[i])
+    return out
+
+
 def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: int,
-                  max_distance_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  max_distance_px: float, extents: np.ndarray | None = None,
+                  max_gap_px: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Agglomerative clustering of lines with the Hausdorff distance, cut at a threshold.
 
     scipy's hierarchical clustering (complete linkage: every pair inside a cluster is closer
     than the threshold) stops merging when the inter-cluster distance reaches
     ``max_distance_px``. Each cluster is represented by the weighted vector mean of its
-    members' line vectors (signs aligned first).
+    members' line vectors (signs aligned first). With ``extents`` (segments of the short
+    family), segments further apart along their direction than ``max_gap_px`` are never
+    merged: nearly collinear column edges of two different rows stay separate lines.
 
     Returns
     -------
@@ -185,6 +225,8 @@ def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: in
     d = hausdorff_line_distance(l, width, height)
     z = linkage(squareform(d, checks=False), method="complete")
     labels = fcluster(z, t=max_distance_px, criterion="distance") - 1
+    if extents is not None:
+        labels = _split_by_gaps(labels, np.asarray(extents, float).reshape(-1, 2, 2), max_gap_px)
     m = labels.max() + 1
     out = np.zeros((m, 3))
     cw = np.zeros(m)
@@ -305,6 +347,47 @@ class LineGraph:
         return adj
 
 
+def support_extents(lines: np.ndarray, extents: np.ndarray, supported: np.ndarray,
+                    max_gap_px: float) -> np.ndarray:
+    """Grow each segment along its line over the edge-supported runs that touch it.
+
+    The line is sampled at 1 px across the image; supported samples (``supported[v, u]``)
+    separated by gaps <= max_gap_px form runs; the new extent is the union of the segment and
+    of the runs that overlap it (Hough segments often cover only part of a column edge).
+
+    Parameters
+    ----------
+    lines : (N, 3); extents : (N, 2, 2) segment endpoints; supported : (H, W) bool
+    """
+    h, w = supported.shape
+    out = np.asarray(extents, float).reshape(-1, 2, 2).copy()
+    p0s, p1s, ok = border_points(lines, w, h)
+    for i in np.flatnonzero(ok):
+        p0, p1 = p0s[i], p1s[i]
+        n = int(np.ceil(np.linalg.norm(p1 - p0))) + 1
+        t = np.linspace(0.0, 1.0, n)
+        pts = p0[None] + t[:, None] * (p1 - p0)[None]
+        u = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
+        v = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
+        sup = supported[v, u]
+        idx = np.flatnonzero(sup)
+        if len(idx) == 0:
+            continue
+        breaks = np.flatnonzero(np.diff(idx) > max_gap_px)
+        starts = np.concatenate([[idx[0]], idx[breaks + 1]])
+        ends = np.concatenate([idx[breaks], [idx[-1]]])
+        d = p1 - p0
+        ln = float(np.linalg.norm(d))
+        te = (out[i] - p0) @ d / (ln * ln) * (n - 1)  # sample index of the segment ends
+        lo, hi = te.min(), te.max()
+        new_lo, new_hi = lo, hi
+        for a, b in zip(starts, ends):
+            if b >= lo - max_gap_px and a <= hi + max_gap_px:
+                new_lo, new_hi = min(new_lo, a), max(new_hi, b)
+        out[i] = [pts[int(np.clip(round(new_lo), 0, n - 1))], pts[int(np.clip(round(new_hi), 0, n - 1))]]
+    return out
+
+
 def intersect(l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
     """Homogeneous intersections of line arrays (broadcast) -> (..., 2) points (inf if parallel)."""
     x = np.cross(l1, l2)
@@ -324,7 +407,9 @@ def segment_support(dist_px: np.ndarray, p: np.ndarray, q: np.ndarray, near_px: 
 
 def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: np.ndarray,
                      near_px: float, min_support: float, margin_px: float = 1.0,
-                     max_rounds: int = 4) -> LineGraph:
+                     max_rounds: int = 4, short_extents: np.ndarray | None = None,
+                     extent_margin_px: float = 8.0, short_weights: np.ndarray | None = None,
+                     min_separation_px: float = 3.0) -> LineGraph:
     """Vertices at the long x short intersections, edges between consecutive supported ones.
 
     ``dist_px`` is the distance transform of the edge map (distance to the nearest edge pixel).
@@ -339,6 +424,12 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
     dist_px : (H, W) float distance to the nearest edge pixel [px]
     near_px : a sample is supported when its edge distance is <= near_px [px]
     min_support : minimum supported fraction of a graph edge [0..1]
+    short_extents : optional (B, 2, 2) segment endpoints of the short lines: a vertex must lie
+        within ``extent_margin_px`` of its short line's segment (a column edge belongs to
+        one row; its infinite line must not cut other rows' modules)
+    short_weights, min_separation_px : of two vertices on one long line closer than
+        min_separation_px (two short lines found for one column edge), only the one on the
+        heavier short line is kept
     """
     h, w = dist_px.shape
     la, lb = len(long_lines), len(short_lines)
@@ -353,6 +444,19 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
     # parameter of each vertex along its long line (direction (-b, a)) and short line
     t_long = pts[..., 0] * (-long_lines[:, None, 1]) + pts[..., 1] * long_lines[:, None, 0]
     t_short = pts[..., 0] * (-short_lines[None, :, 1]) + pts[..., 1] * short_lines[None, :, 0]
+    if short_extents is not None:
+        ext = np.asarray(short_extents, float).reshape(-1, 2, 2)
+        te = ext[..., 0] * (-short_lines[:, None, 1]) + ext[..., 1] * short_lines[:, None, 0]  # (B, 2)
+        lo, hi = te.min(axis=1) - extent_margin_px, te.max(axis=1) + extent_margin_px
+        alive &= (t_short >= lo[None, :]) & (t_short <= hi[None, :])
+    if short_weights is not None and min_separation_px > 0:
+        wts = np.asarray(short_weights, float)
+        for i in range(la):
+            js = np.flatnonzero(alive[i])
+            js = js[np.argsort(t_long[i, js])]
+            for j0, j1 in zip(js[:-1], js[1:]):
+                if alive[i, j0] and alive[i, j1] and abs(t_long[i, j1] - t_long[i, j0]) < min_separation_px:
+                    alive[i, j0 if wts[j0] < wts[j1] else j1] = False
     cache: dict[tuple[int, int, int, int], float] = {}
 
     def support(a: tuple[int, int], b: tuple[int, int]) -> float:
