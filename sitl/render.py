@@ -177,6 +177,10 @@ class Renderer:
         self._gw, self._gh = (self._cw + 1) // 2, (self._ch + 1) // 2
         self._kg = np.array([[cam.fx / 2, 0.0, (self._ccx + 0.5) / 2 - 0.5],
                              [0.0, cam.fy / 2, (self._ccy + 0.5) / 2 - 0.5], [0.0, 0.0, 1.0]])
+        # coarse grid whose resize (INTER_LINEAR, pixel-centre aligned) lands on half-canvas pixels
+        nu, nv = (self._gw + 3) // 4, (self._gh + 3) // 4
+        self._gu = ((np.arange(nu, dtype=np.float32) + 0.5) * (self._gw / nu) - 0.5)[None, :]
+        self._gv = ((np.arange(nv, dtype=np.float32) + 0.5) * (self._gh / nv) - 0.5)[:, None]
 
     @property
     def canvas_size(self) -> tuple[int, int]:
@@ -312,9 +316,21 @@ class Renderer:
         tg = app.ground_texel_m * 2 ** level
         cols = np.stack([r_cw @ np.array([tg, 0.0, 0.0]), r_cw @ np.array([0.0, -tg, 0.0]),
                          r_cw @ (np.array([0.0, 0.0, g]) - c)], axis=1)
-        h_g = self._kg @ cols
-        half = cv2.warpPerspective(tex, h_g, (self._gw, self._gh), flags=cv2.INTER_LINEAR | cv2.WARP_FILL_OUTLIERS,
-                                   borderMode=cv2.BORDER_WRAP)
+        h_inv = np.linalg.inv(self._kg @ cols)  # half-canvas pixel -> ground texel
+        h_inv /= h_inv[2, 2] if abs(h_inv[2, 2]) > 1e-12 else 1.0
+        hh = h_inv.astype(np.float32)
+        # texel coordinates on a coarse grid (every 4th half-canvas pixel), interpolated (the
+        # homography is smooth below the horizon), then wrapped into the tile
+        gu, gv = self._gu, self._gv
+        w = hh[2, 0] * gu + hh[2, 1] * gv + hh[2, 2]
+        w = np.where(w > 1e-6, w, np.float32(1e-6))
+        mxc = (hh[0, 0] * gu + hh[0, 1] * gv + hh[0, 2]) / w
+        myc = (hh[1, 0] * gu + hh[1, 1] * gv + hh[1, 2]) / w
+        size = (self._gw, self._gh)
+        th, tw = tex.shape[:2]
+        mx = np.mod(cv2.resize(mxc, size, interpolation=cv2.INTER_LINEAR), np.float32(tw))
+        my = np.mod(cv2.resize(myc, size, interpolation=cv2.INTER_LINEAR), np.float32(th))
+        half = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         # shadows of the benches on the ground (projected along the sun)
         s = light.sun
         if s[2] > 0.02 and self._shadow_factor < 0.999:
@@ -363,7 +379,7 @@ class Renderer:
             depth_min = float(((ch.corners_m - c) @ pose.r_world_from_cam[:, 2]).min())
             footprint_m = depth_min / fx
             level = 0
-            while level + 1 < _N_LEVELS and _BASE_TEXEL_M * 2 ** (level + 1) <= 0.6 * footprint_m:
+            while level + 1 < _N_LEVELS and _BASE_TEXEL_M * 2 ** (level + 1) <= 0.9 * footprint_m:
                 level += 1
             tex, a_s, b_s, a_t, b_t = self._texture(ch, front, level)
             origin = ch.origin_m + ch.e_s * b_s + ch.e_t * b_t
@@ -384,20 +400,26 @@ class Renderer:
         u_g = self._kc[0, 0] * g_c[0] / g_c[2] + self._kc[0, 2]
         v_g = self._kc[1, 1] * g_c[1] / g_c[2] + self._kc[1, 2]
         sig = np.radians(light.glare_sigma_deg)
-        rad_px = self.cam.fx * np.tan(min(4.0 * 3.0 * sig, 1.2)) / g_c[2]
+        # the halo 0.3 S exp(-a^2 / (2 (3 sig)^2)) falls below 1.5 DN at this angle
+        a_max = 3.0 * sig * np.sqrt(2.0 * np.log(max(0.3 * strength / 1.5, 1.0001)))
+        rad_px = self.cam.fx * np.tan(min(a_max, 1.2)) / g_c[2]
         x0, x1 = int(max(u_g - rad_px, 0)), int(min(u_g + rad_px, self._cw))
         y0, y1 = int(max(v_g - rad_px, 0)), int(min(v_g + rad_px, self._ch))
-        if x1 <= x0 or y1 <= y0:
+        if x1 - x0 < 2 or y1 - y0 < 2:
             return
-        ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float32)
-        dx = (xs - self._kc[0, 2]) / self._kc[0, 0]
-        dy = (ys - self._kc[1, 2]) / self._kc[1, 1]
+        # evaluate the smooth blob on a coarse grid (every 8 px) and upsample
+        step = 8
+        xs = np.linspace(x0, x1 - 1, max((x1 - x0) // step, 2), dtype=np.float32)
+        ys = np.linspace(y0, y1 - 1, max((y1 - y0) // step, 2), dtype=np.float32)
+        dx = ((xs - self._kc[0, 2]) / self._kc[0, 0])[None, :]
+        dy = ((ys - self._kc[1, 2]) / self._kc[1, 1])[:, None]
         cosang = (dx * g_c[0] + dy * g_c[1] + g_c[2]) / np.sqrt(dx * dx + dy * dy + 1.0)
         ang2 = 2.0 * (1.0 - np.clip(cosang, -1, 1))  # ~ angle^2 for small angles
-        glare = strength * (np.exp(-ang2 / (2 * sig * sig)) + 0.3 * np.exp(-ang2 / (2 * (3 * sig) ** 2)))
-        glare *= bench_mask[y0:y1, x0:x1] > 0
+        blob = strength * (np.exp(-ang2 / (2 * sig * sig)) + 0.3 * np.exp(-ang2 / (2 * (3 * sig) ** 2)))
+        blob = cv2.resize(np.clip(blob, 0, 255).astype(np.uint8), (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+        on_modules = (bench_mask[y0:y1, x0:x1] > 0).astype(np.uint8)
         roi = canvas[y0:y1, x0:x1]
-        roi[:] = np.clip(roi.astype(np.float32) + glare[..., None], 0, 255).astype(np.uint8)
+        cv2.add(roi, cv2.merge([blob, blob, blob]), dst=roi, mask=on_modules)
 
     # ------------------------------------------------------------------ public API
     def render(self, pose: Pose, *, t_s: float = 0.0, exposure: float = 1.0,
