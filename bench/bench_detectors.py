@@ -19,11 +19,29 @@ import numpy as np
 TARGETS = {"unet": {"median_ms": 15.0, "p95_ms": 25.0}, "yolo": {"median_ms": 60.0}}
 
 
-def _scene() -> np.ndarray:
-    """A 1920x1080 PV scene (sitl renderer when present, else the cv2 training-scene drawer)."""
-    from inspector.train.synthetic import draw_scene  # numpy/cv2 only (no torch)
+_SCENE: list = []
 
-    img, _, _ = draw_scene(np.random.default_rng(7), 1920, 1080)
+
+def _scene() -> np.ndarray:
+    """A 1920x1080 PV scene: frame 10 of a rendered ppa1 replica (sitl), else a cv2 drawing."""
+    if _SCENE:
+        return _SCENE[0]
+    try:
+        import tempfile
+
+        import cv2
+        from sitl.dataset import make_flight
+
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = make_flight("ppa1", f"{tmp}/ppa1", seed=4242, frames=11, progress=False)
+            img = cv2.imread(str(folder / "frames" / "000010.jpg"), cv2.IMREAD_COLOR)
+            if img is None:
+                img = cv2.imread(str(sorted((folder / "frames").iterdir())[-1]), cv2.IMREAD_COLOR)
+    except ImportError:
+        from inspector.train.synthetic import draw_scene  # numpy/cv2 only (no torch)
+
+        img, _, _ = draw_scene(np.random.default_rng(7), 1920, 1080)
+    _SCENE.append(img)
     return img
 
 

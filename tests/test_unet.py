@@ -141,3 +141,76 @@ def test_presegmenter_mask_at_image_resolution(tmp_path):
     inter = np.count_nonzero((m > 0) & (truth > 0))
     union = np.count_nonzero((m > 0) | (truth > 0))
     assert inter / union > 0.95
+
+
+# --------------------------------------------------------------------------- shipped weights
+from inspector.weights import default_weights_dir, load_manifest  # noqa: E402
+
+
+def _shipped(name):
+    try:
+        return load_manifest(default_weights_dir() / "manifest.toml").entry(name)
+    except WeightsError:
+        return None
+
+
+def _iou_matches(dets, quads, min_iou=0.5):
+    used, found = set(), 0
+    for q in quads:
+        best = max(((quad_iou(d.corners_px, q), k) for k, d in enumerate(dets) if k not in used), default=(0, -1))
+        if best[0] >= min_iou:
+            found += 1
+            used.add(best[1])
+    return found, len(dets) - len(used)
+
+
+@pytest.fixture(scope="module")
+def rendered_flight(tmp_path_factory):
+    """Two frames of fresh ppa1 and ppb replicas (seed 4242, not used in training)."""
+    dataset = pytest.importorskip("sitl.dataset")
+    out = []
+    for name in ("ppa1", "ppb"):
+        folder = tmp_path_factory.mktemp(name) / name
+        dataset.make_flight(name, folder, seed=4242, frames=2, progress=False)
+        out.append(folder)
+    return out
+
+
+def _frames_with_truth(folder):
+    import csv
+
+    vis = {}
+    with open(folder / "truth" / "visible.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            vis.setdefault(int(r["frame"]), []).append(
+                np.array([[float(r[f"u{k}"]), float(r[f"v{k}"])] for k in range(4)]))
+    with open(folder / "frames.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            yield cv2.imread(str(folder / r["file"]), cv2.IMREAD_COLOR), vis.get(int(r["frame"]), [])
+
+
+@pytest.mark.skipif(_shipped("unet") is None, reason="no shipped U-Net weights in weights/manifest.toml")
+def test_shipped_unet_detects_rendered_modules(rendered_flight):
+    det = UNetDetector(threads=1)
+    found = possible = fp = 0
+    for folder in rendered_flight:
+        for img, quads in _frames_with_truth(folder):
+            dets = det.detect(img)
+            k, f = _iou_matches(dets.modules, quads)
+            found, possible, fp = found + k, possible + len(quads), fp + f
+    assert possible > 50
+    assert found / possible >= 0.95, (found, possible)
+
+
+@pytest.mark.skipif(_shipped("preseg") is None, reason="no shipped pre-segmentation weights")
+def test_shipped_preseg_covers_the_visible_modules(rendered_flight):
+    pre = PreSegmenter(threads=1)
+    inside = total = 0
+    for folder in rendered_flight:
+        for img, quads in _frames_with_truth(folder):
+            m = pre.mask(img)
+            for q in quads:
+                c = np.round(q.mean(axis=0)).astype(int)
+                inside += int(m[c[1], c[0]] > 0)
+                total += 1
+    assert total > 50 and inside / total >= 0.95, (inside, total)
