@@ -104,3 +104,269 @@ def match_truth(dets, truth_px):
                 best_iou[k] = iou
                 corner_err[k] = np.linalg.norm(d.corners_px - t, axis=1).max()
     return best_iou, corner_err
+
+
+# --------------------------------------------------------------------------- analytic: lines
+def test_hausdorff_distance_of_hand_made_lines():
+    w, h = 800, 450
+    horiz = eg.line_through(np.array([0.0, 100.0]), np.array([799.0, 100.0]))
+    shifted = eg.line_through(np.array([0.0, 110.0]), np.array([799.0, 110.0]))
+    tilted = eg.line_through(np.array([0.0, 100.0]), np.array([799.0, 120.0]))
+    d = eg.hausdorff_line_distance(np.stack([horiz, shifted, tilted]), w, h)
+    assert np.allclose(d, d.T) and np.allclose(np.diag(d), 0.0)
+    assert d[0, 1] == pytest.approx(10.0, abs=1e-9)
+    # tilted: its border point (799, 120) is 20 px from `horiz`; the other terms are smaller
+    assert d[0, 2] == pytest.approx(20.0, abs=1e-9)
+    # tilted vs shifted: (0, 100) is 10 px from v=110, (799, 120) is 10 px, and the border points
+    # of `shifted` are 10 * cos(atan(20/799)) from `tilted`
+    assert d[1, 2] == pytest.approx(10.0, abs=1e-9)
+    # a vertical line: border points (400, 0), (400, 449) -> 100 and 349 px from v=100
+    vert = eg.line_through(np.array([400.0, 0.0]), np.array([400.0, 449.0]))
+    assert eg.hausdorff_line_distance(np.stack([horiz, vert]), w, h)[0, 1] == pytest.approx(400.0, abs=1e-9)
+
+
+def test_border_points_and_lines_missing_the_image():
+    p0, p1, ok = eg.border_points(np.array([[0.0, 1.0, -50.0], [0.0, 1.0, 500.0]]), 800, 450)
+    assert ok.tolist() == [True, False]
+    assert sorted([p0[0, 0], p1[0, 0]]) == [0.0, 799.0] and p0[0, 1] == p1[0, 1] == 50.0
+    with pytest.raises(ValueError, match="do not cross"):
+        eg.hausdorff_line_distance(np.array([[0.0, 1.0, -50.0], [0.0, 1.0, 500.0]]), 800, 450)
+
+
+def test_hierarchical_clustering_stops_at_the_threshold_and_takes_the_vector_mean():
+    ys = [100.0, 102.0, 104.0, 200.0, 201.0]
+    lines = np.array([[0.0, 1.0, -y] for y in ys])
+    lines[1] *= -1.0  # the sign of a homogeneous line must not matter
+    cl, w, lab = eg.cluster_lines(lines, np.ones(5), 800, 450, max_distance_px=6.0)
+    assert len(cl) == 2 and lab[0] == lab[1] == lab[2] != lab[3] == lab[4]
+    offsets = sorted(-c[2] / c[1] for c in cl)
+    assert offsets == pytest.approx([102.0, 200.5], abs=1e-9)
+    assert sorted(w.tolist()) == [2.0, 3.0]
+    # below the 4 px spread of the first group, it splits
+    cl2, _, _ = eg.cluster_lines(lines, np.ones(5), 800, 450, max_distance_px=3.0)
+    assert len(cl2) == 3
+
+
+def test_collinear_segments_of_different_rows_stay_separate():
+    lines = np.array([[1.0, 0.0, -300.0], [1.0, 0.0, -301.0], [1.0, 0.0, -300.5]])
+    ext = np.array([[[300, 10], [300, 100]], [[301, 105], [301, 150]], [[300.5, 300], [300.5, 400]]], float)
+    _, _, lab = eg.cluster_lines(lines, np.ones(3), 800, 450, 6.0, ext, max_gap_px=20.0)
+    assert lab[0] == lab[1] != lab[2]
+
+
+def test_refine_lines_converges_to_the_centre_of_a_two_flank_band():
+    rng = np.random.default_rng(0)
+    u = np.arange(0, 800, 1.0)
+    pts = np.concatenate([np.column_stack([u, 200.0 + 0.01 * u - 2.0]), np.column_stack([u, 200.0 + 0.01 * u + 2.0])])
+    pts += rng.normal(0, 0.3, pts.shape)
+    start = eg.line_through(np.array([0.0, 198.0]), np.array([799.0, 207.0]))  # off by 2 px and 0.3 deg
+    ref, n = eg.refine_lines(start[None], pts, band_px=5.0)
+    truth = eg.line_through(np.array([0.0, 200.0]), np.array([799.0, 207.99]))
+    assert n[0] > 1500
+    d = eg.hausdorff_line_distance(np.stack([ref[0], truth]), 800, 450)[0, 1]
+    assert d < 0.1
+
+
+# --------------------------------------------------------------------------- Gaussian sphere
+def _grid_lines(cam: CameraModel, pose: Pose, n_x: int = 6, n_y: int = 4, size=(1.0, 2.0)):
+    """Image lines (undistorted pinhole) of a planar grid z=0: rows along x, columns along y."""
+    xs = np.arange(n_x) * size[0]
+    ys = np.arange(n_y) * size[1]
+    pin = CameraModel(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    along_x, along_y = [], []
+    for y in ys:
+        px, _ = project_points(pin, pose, np.array([[xs[0], y, 0.0], [xs[-1], y, 0.0]]))
+        along_x.append(eg.line_through(px[0], px[1]))
+    for x in xs:
+        px, _ = project_points(pin, pose, np.array([[x, ys[0], 0.0], [x, ys[-1], 0.0]]))
+        along_y.append(eg.line_through(px[0], px[1]))
+    return pin, np.array(along_x), np.array(along_y)
+
+
+def test_vanishing_points_of_a_projected_grid_are_the_camera_directions_of_its_axes():
+    cam = h20t_wide_1080p()
+    pose = look_at((-4.0, -9.0, 7.0), (2.5, 3.0, 0.0))  # strongly oblique
+    pin, lx, ly = _grid_lines(cam, pose)
+    r_cam = pose.r_cam_from_world
+    for lines, axis in ((lx, [1.0, 0.0, 0.0]), (ly, [0.0, 1.0, 0.0])):
+        n = eg.great_circle_normals(lines, pin.k)
+        v = eg.vanishing_direction(n)
+        assert eg.angle_between_directions_deg(v, r_cam @ np.array(axis)) < 1e-6
+
+
+def test_perpendicularity_holds_on_the_sphere_but_not_in_the_image():
+    cam = h20t_wide_1080p()
+    pose = look_at((-4.0, -9.0, 7.0), (2.5, 3.0, 0.0))
+    pin, lx, ly = _grid_lines(cam, pose)
+    image_angle = np.degrees(np.arccos(abs(lx[0, :2] @ ly[0, :2])))
+    assert abs(image_angle - 90.0) > 10.0  # perspective destroys image perpendicularity
+    vx = eg.vanishing_direction(eg.great_circle_normals(lx, pin.k))
+    vy = eg.vanishing_direction(eg.great_circle_normals(ly, pin.k))
+    assert abs(eg.angle_between_directions_deg(vx, vy) - 90.0) < 1e-6
+    # constrained estimate from a single column line equals the free one
+    vy1 = eg.vanishing_direction(eg.great_circle_normals(ly[:1], pin.k), orthogonal_to=vx)
+    assert eg.angle_between_directions_deg(vy1, vy) < 1e-6
+
+
+def test_robust_vanishing_direction_rejects_lines_without_perpendicular_support():
+    cam = h20t_wide_1080p()
+    pose = look_at((-2.0, -10.0, 8.0), (2.5, 3.0, 0.0))
+    pin, lx, ly = _grid_lines(cam, pose, n_x=8, n_y=4)
+    rng = np.random.default_rng(3)
+    junk = []
+    for _ in range(5):  # random lines through the image
+        p = rng.uniform([0, 0], [cam.width, cam.height], (2, 2))
+        junk.append(eg.line_through(p[0], p[1]))
+    tol = np.radians(0.5)
+    nx = eg.great_circle_normals(lx, pin.k)
+    vx, in_x = eg.robust_vanishing_direction(nx, np.ones(len(nx)), tol)
+    ns = eg.great_circle_normals(np.vstack([ly, junk]), pin.k)
+    vy, in_y = eg.robust_vanishing_direction(ns, np.ones(len(ns)), tol, orthogonal_to=vx)
+    assert in_x.all()
+    assert in_y[: len(ly)].all() and not in_y[len(ly):].any()
+    assert eg.angle_between_directions_deg(vy, pose.r_cam_from_world @ np.array([0.0, 1.0, 0.0])) < 1e-6
+
+
+# --------------------------------------------------------------------------- graph
+def test_4_cycles_of_a_hand_made_graph():
+    # 3 x 4 grid of vertices (2 x 3 cells) + a triangle + a pentagon + K4
+    def vid(r, c):
+        return r * 4 + c
+
+    edges = []
+    for r in range(3):
+        for c in range(4):
+            if c < 3:
+                edges.append((vid(r, c), vid(r, c + 1)))
+            if r < 2:
+                edges.append((vid(r, c), vid(r + 1, c)))
+    edges += [(12, 13), (13, 14), (14, 12)]  # triangle
+    edges += [(15, 16), (16, 17), (17, 18), (18, 19), (19, 15)]  # pentagon
+    edges += [(20, 21), (20, 22), (20, 23), (21, 22), (21, 23), (22, 23)]  # K4: three 4-cycles
+    adj = [set() for _ in range(24)]
+    for a, b in edges:
+        adj[a].add(b)
+        adj[b].add(a)
+    cycles = eg.simple_4_cycles(adj)
+
+    def edge_set(cyc):
+        return frozenset(frozenset(e) for e in zip(cyc, cyc[1:] + cyc[:1]))
+
+    sets = {edge_set(c) for c in cycles}
+    assert len(cycles) == len(sets) == 6 + 3  # each cycle exactly once
+    for r in range(2):
+        for c in range(3):
+            assert edge_set((vid(r, c), vid(r, c + 1), vid(r + 1, c + 1), vid(r + 1, c))) in sets
+    assert sum(1 for c in cycles if set(c) == {20, 21, 22, 23}) == 3
+    for a, b, c, d in cycles:  # cycle order: consecutive vertices are adjacent
+        assert b in adj[a] and c in adj[b] and d in adj[c] and a in adj[d]
+
+
+def test_logical_coordinates_from_cell_adjacency():
+    # cells (long_top, short_left, long_bottom, short_right); a 2 x 3 block with (1, 1) missing,
+    # and a separate single cell further right (another bench)
+    cells = [(0, 0, 1, 1), (0, 1, 1, 2), (0, 2, 1, 3), (1, 0, 2, 1), (1, 2, 2, 3), (0, 5, 1, 6)]
+    rc, comp = eg.logical_coordinates(cells)
+    assert comp.tolist() == [0, 0, 0, 0, 0, 1]
+    assert [tuple(x) for x in rc[:5]] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 2)]
+    assert tuple(rc[5]) == (0, 0)
+
+
+def test_line_graph_on_a_drawn_grid_prunes_unsupported_crossings():
+    h, w = 300, 500
+    edges = np.zeros((h, w), np.uint8)
+    ys, xs = [50, 120, 190], [60, 140, 220, 300]
+    for y in ys:
+        cv2.line(edges, (xs[0], y), (xs[-1], y), 255, 1)
+    for x in xs:
+        cv2.line(edges, (x, ys[0]), (x, ys[-1]), 255, 1)
+    long_l = np.array([[0.0, 1.0, -y] for y in ys] + [[0.0, 1.0, -260.0]])  # the last has no edges
+    short_l = np.array([[1.0, 0.0, -x] for x in xs] + [[1.0, 0.0, -400.0]])  # likewise
+    dist = np.where(edges > 0, 0.0, np.inf)
+    g = eg.build_line_graph(long_l, short_l, dist, near_px=0.5, min_support=0.9)
+    assert len(g.vertices_px) == 12 and len(g.edges) == 3 * 3 + 4 * 2
+    assert len(eg.simple_4_cycles(g.adjacency())) == 6
+    # a short line crossing the long edges without support of its own must not split them
+    short_x = np.vstack([short_l, [[1.0, 0.0, -100.0]]])
+    g2 = eg.build_line_graph(long_l, short_x, dist, near_px=0.5, min_support=0.9)
+    assert len(g2.vertices_px) == 12 and len(eg.simple_4_cycles(g2.adjacency())) == 6
+
+
+# --------------------------------------------------------------------------- image stages
+def test_focus_measure_falls_with_blur_and_ignores_contrast():
+    rng = np.random.default_rng(1)
+    img = cv2.resize(rng.uniform(0, 255, (60, 100)).astype(np.uint8), (400, 240), interpolation=cv2.INTER_NEAREST)
+    f = [focus_measure(AdaptiveBlur.blur(img, k)) for k in (1, 3, 5, 7, 9)]
+    assert all(a > b for a, b in zip(f[:-1], f[1:]))
+    low = cv2.convertScaleAbs(img, alpha=0.4, beta=30)  # darker, lower contrast
+    assert focus_measure(low) == pytest.approx(focus_measure(img), rel=0.05)
+
+
+def test_adaptive_blur_grows_until_the_target_and_holds():
+    rng = np.random.default_rng(2)
+    img = cv2.resize(rng.uniform(0, 255, (60, 100)).astype(np.uint8), (400, 240), interpolation=cv2.INTER_NEAREST)
+    f = {k: focus_measure(AdaptiveBlur.blur(img, k)) for k in (1, 3, 5, 7, 9)}
+    target = 0.5 * (f[5] + f[7])  # needs kernel 7
+    ab = AdaptiveBlur(target, 1, 15)
+    out = ab.apply(img)
+    assert ab.kernel_px == 7 and focus_measure(out) <= target
+    for _ in range(3):  # stable over frames
+        ab.apply(img)
+        assert ab.kernel_px == 7
+    sharp_target = 10.0 * f[1]  # an easier target: shrinks one step per frame down to the minimum
+    ab.focus_target = sharp_target
+    ks = []
+    for _ in range(4):
+        ab.apply(img)
+        ks.append(ab.kernel_px)
+    assert ks == [5, 3, 1, 1]
+    with pytest.raises(ConfigError):
+        AdaptiveBlur(0.0)
+
+
+def test_rectification_maps_back_to_distorted_pixels_exactly():
+    cam = h20t_wide_1080p()
+    rect = make_rectification(cam, 1920, 1080, 800)
+    assert rect.work_size == (800, 450) and rect.pyramid_levels == 1
+    pose = look_at((0.0, -12.0, 5.0), (0.0, 0.0, 1.0))
+    rng = np.random.default_rng(4)
+    pts = rng.uniform([-6, -1, 0], [6, 1, 3], (50, 3))
+    px_dist, _ = project_points(cam, pose, pts)
+    px_work, _ = project_points(rect.cam_work, pose, pts)
+    assert np.abs(work_to_distorted_px(rect, px_work) - px_dist).max() < 1e-9
+    # the remap puts a distorted-image dot at its undistorted working position
+    img = np.zeros((1080, 1920, 3), np.uint8)
+    target = px_dist[np.argmax(np.abs(px_dist[:, 0] - 960))]  # far from the centre
+    cv2.circle(img, (int(round(target[0])), int(round(target[1]))), 6, (255, 255, 255), -1)
+    from inspector.vision.edge import rectify_gray
+
+    g = rectify_gray(img, rect).astype(float)
+    v, u = np.mgrid[0:450, 0:800]
+    c = np.array([(g * u).sum(), (g * v).sum()]) / g.sum()
+    back = work_to_distorted_px(rect, c[None])[0]
+    assert np.linalg.norm(back - np.round(target)) < 0.6
+
+
+def test_presegmentation_keeps_the_largest_segment_and_its_axis():
+    m = np.zeros((225, 400), np.uint8)
+    cv2.rectangle(m, (20, 100), (250, 130), 255, -1)  # the inspected row (largest)
+    cv2.rectangle(m, (270, 102), (390, 128), 255, -1)  # the next bench of the same row
+    cv2.rectangle(m, (60, 20), (240, 40), 255, -1)  # a neighbouring row (smaller, parallel)
+    keep = presegmentation_keep(m)
+    assert keep[115, 100] == 255 and keep[115, 300] == 255 and keep[30, 100] == 0
+
+
+def test_input_and_parameter_errors():
+    det = EdgeDetector()
+    with pytest.raises(DetectorInputError, match="dtype"):
+        det.detect(np.zeros((100, 100, 3), np.float32))
+    with pytest.raises(DetectorInputError, match="shape"):
+        det.detect(np.zeros((100, 100), np.uint8))
+    with pytest.raises(ConfigError, match="blur_kernel_max_px"):
+        EdgeParams(blur_kernel_max_px=8)
+    with pytest.raises(ConfigError, match="unknown"):
+        EdgeDetector(no_such_param=1)
+    bad_mask = EdgeDetector(mask_fn=lambda im: np.zeros((10, 10), np.float32))
+    with pytest.raises(DetectorInputError, match="mask_fn"):
+        bad_mask.detect(np.zeros((216, 384, 3), np.uint8))
+    assert det.name == "edge"

@@ -210,14 +210,14 @@ def make_rectification(cam: CameraModel, width: int, height: int, max_dim_px: in
     levels, pw, ph = 0, width, height
     while (pw + 1) // 2 >= ww and (ph + 1) // 2 >= wh:  # halve while still >= the working size
         pw, ph, levels = (pw + 1) // 2, (ph + 1) // 2, levels + 1
-    cam_pyr = cam_in.scaled(pw, ph)  # the distorted input after pyrDown
+    f = 2.0 ** levels  # cv2.pyrDown: output pixel i is centred on input pixel 2 i
+    cam_pyr = CameraModel(pw, ph, cam_in.fx / f, cam_in.fy / f, cam_in.cx / f, cam_in.cy / f, cam_in.dist)
     sw = cam_in.scaled(ww, wh)
     cam_work = CameraModel(ww, wh, sw.fx, sw.fy, sw.cx, sw.cy)
     mx, my = cv2.initUndistortRectifyMap(cam_pyr.k, cam_pyr.dist_array, None, cam_work.k, (ww, wh), cv2.CV_32FC1)
     m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
     # the float maps are kept in full-input pixels, for masks of any size
-    fx_, fy_ = width / pw, height / ph
-    return Rectification(cam_in, cam_work, levels, m1, m2, (mx + 0.5) * fx_ - 0.5, (my + 0.5) * fy_ - 0.5)
+    return Rectification(cam_in, cam_work, levels, m1, m2, mx * f, my * f)
 
 
 def rectify_gray(image_bgr: np.ndarray, rect: Rectification) -> np.ndarray:
