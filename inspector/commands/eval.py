@@ -19,11 +19,24 @@ from inspector.errors import FlightFolderError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", type=Path, help="run folder (poses.csv, detections.jsonl)")
+    parser.add_argument("run", type=Path, nargs="?", default=None,
+                        help="run folder (poses.csv, detections.jsonl); omit with --matrix")
     parser.add_argument("--flight", type=Path, default=None, help="flight folder with truth/ (default: run.json 'flight')")
     parser.add_argument("--th-d", type=float, default=10.0, help="distance threshold th_d for the eps_d column [m]")
     parser.add_argument("--gap-tol-px", type=float, default=25.0, help="gap match tolerance [px]")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG trajectory plots")
+    mx = parser.add_argument_group("matrix (inspector eval --matrix): every dataset x detector, the paper's tables")
+    mx.add_argument("--matrix", action="store_true", help="run the evaluation matrix (inspector.matrix)")
+    mx.add_argument("--out", type=Path, default=Path("runs/matrix"), help="matrix report folder (default runs/matrix)")
+    mx.add_argument("--frames", type=int, default=None, help="only the first N frames of every replica")
+    mx.add_argument("--cache", type=Path, default=Path("data/replicas"),
+                    help="folder of the rendered replicas, reused between runs (default data/replicas)")
+    mx.add_argument("--datasets", default="ppa1,ppa2,ppb,heldout", help="comma-separated datasets")
+    mx.add_argument("--detectors", default="edge,unet,yolo,truth",
+                    help="comma-separated detectors (unet/yolo are skipped without verified weights)")
+    mx.add_argument("--filters", default="paper", help="comma-separated filters, the first is the main one (paper,ekf)")
+    mx.add_argument("--weights", type=Path, default=None, help="weights folder with manifest.toml")
+    mx.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -246,7 +259,11 @@ def plot_trajectories(run: Path, flight: Path) -> list[Path]:
 def run(args) -> int:
     from inspector.evaluation import json_safe
 
+    if getattr(args, "matrix", False):
+        return run_matrix_command(args)
     runp: Path = args.run
+    if runp is None:
+        raise FlightFolderError("inspector eval: give a RUN folder, or --matrix")
     if not runp.is_dir():
         raise FlightFolderError(f"{runp}: run folder not found")
     flight = args.flight
@@ -262,4 +279,25 @@ def run(args) -> int:
     if not args.no_plots:
         plot_trajectories(runp, flight)
     print(metrics_markdown(m))
+    return 0
+
+
+def run_matrix_command(args) -> int:
+    """`inspector eval --matrix`: see inspector.matrix."""
+    import sys
+
+    from inspector.matrix import MatrixSpec, run_matrix
+
+    def split(v: str) -> tuple[str, ...]:
+        return tuple(x.strip() for x in str(v).split(",") if x.strip())
+
+    if args.run is not None:
+        raise FlightFolderError("inspector eval --matrix takes no RUN folder (it writes its own under --out)")
+    spec = MatrixSpec(out_dir=args.out, cache_dir=args.cache, datasets=split(args.datasets),
+                      detectors=split(args.detectors), frames=args.frames, filters=split(args.filters),
+                      plots=not args.no_plots, weights_dir=args.weights)
+    command = "inspector " + " ".join(sys.argv[1:]) if sys.argv and "eval" in sys.argv else "inspector eval --matrix"
+    md = run_matrix(spec, command=command, progress=not args.no_progress)
+    print(md.read_text())
+    print(f"wrote {md} and {md.with_suffix('.json')}")
     return 0
