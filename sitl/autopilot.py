@@ -39,7 +39,7 @@ PX4_PARAMS: dict[str, tuple[float, bool]] = {
     "NAV_DLL_ACT": (0, True),
     "COM_DISARM_LAND": (2.0, False),
     "COM_DISARM_PRFLT": (10.0, False),
-    "COM_LOW_BAT_ACT": (0, True),
+    "COM_LOW_BAT_ACT": (3, True),
     "BAT_LOW_THR": (0.15, False),
     "BAT_CRIT_THR": (0.07, False),
     "BAT_EMERGEN_THR": (0.05, False),
@@ -55,7 +55,7 @@ PX4_PARAMS: dict[str, tuple[float, bool]] = {
     "MPC_LAND_ALT2": (5.0, False),
     "MPC_TKO_SPEED": (1.5, False),
     "MPC_YAWRAUTO_MAX": (60.0, False),
-    "RTL_RETURN_ALT": (60.0, False),
+    "RTL_RETURN_ALT": (30.0, False),
     "RTL_DESCEND_ALT": (30.0, False),
     "GF_MAX_HOR_DIST": (0.0, False),
     "GF_MAX_VER_DIST": (0.0, False),
@@ -149,6 +149,7 @@ class Autopilot:
         self.mode = MODE_HOLD
         self.landed_state = LANDED_ON_GROUND
         self.est_err_m = self.gnss.error_m().copy()
+        self.est_err_m[2] = 0.0
         self.home_ned_m = np.zeros(3)            # home in the estimated local frame
         self.global_ok = True
         self._last_gnss_s = 0.0
@@ -233,7 +234,12 @@ class Autopilot:
         self.home_ned_m = self.est_position_m().copy()
         self._hold_target = self.est_position_m().copy()
         self._hold_yaw = self.vehicle.state.yaw_rad
-        self.mode = MODE_HOLD if self.mode not in (MODE_OFFBOARD,) else self.mode
+        if self.mode == MODE_TAKEOFF:        # takeoff requested while disarmed: go now
+            self._hold_target = np.array([self._hold_target[0], self._hold_target[1],
+                                          self.home_ned_m[2] - self._takeoff_alt_m])
+            self.landed_state = LANDED_TAKEOFF
+        elif self.mode != MODE_OFFBOARD:
+            self.mode = MODE_HOLD
         self.events.append("Armed by external command")
         return 0
 
@@ -247,8 +253,7 @@ class Autopilot:
         return 0
 
     def takeoff(self, alt_rel_m: float = math.nan) -> int:
-        if not self.armed:
-            return 1
+        """PX4 accepts takeoff while disarmed too (the mode switches; it climbs once armed)."""
         if not self.global_ok:
             return 1
         alt = self.params["MIS_TAKEOFF_ALT"] if math.isnan(alt_rel_m) else alt_rel_m
@@ -257,7 +262,8 @@ class Autopilot:
         self._hold_target = np.array([p[0], p[1], self.home_ned_m[2] - alt])
         self._hold_yaw = self.vehicle.state.yaw_rad
         self.mode = MODE_TAKEOFF
-        self.landed_state = LANDED_TAKEOFF
+        if self.armed:
+            self.landed_state = LANDED_TAKEOFF
         self.failsafe = False
         return 0
 
@@ -304,10 +310,10 @@ class Autopilot:
         return 0
 
     def offboard_available(self) -> bool:
-        """PX4: offboard selectable only while setpoints arrive (>= 2 Hz, not stale)."""
-        recent = [t for t in self._offboard_rx if self.t_s - t <= 1.0]
-        return (self._offboard_sp is not None and self.t_s - self._offboard_sp_t_s <= self.params["COM_OF_LOSS_T"]
-                and len(recent) >= 2)
+        """PX4: offboard selectable only while setpoints arrive: the newest one must be younger
+        than 0.5 s (i.e. a stream of >= 2 Hz) and than COM_OF_LOSS_T."""
+        age = self.t_s - self._offboard_sp_t_s
+        return self._offboard_sp is not None and age <= min(0.5, self.params["COM_OF_LOSS_T"])
 
     def set_mode(self, mode: tuple[int, int]) -> int:
         if mode == MODE_OFFBOARD:
@@ -353,11 +359,21 @@ class Autopilot:
             return Setpoint(), False
         if self.mode == MODE_OFFBOARD and self._offboard_sp is not None:
             return self._offboard_sp, True
-        if self.mode in (MODE_HOLD, MODE_TAKEOFF):
-            if self.landed_state == LANDED_ON_GROUND and self.mode == MODE_HOLD:
+        if self.mode == MODE_TAKEOFF:
+            if self.landed_state == LANDED_ON_GROUND:
+                return Setpoint(velocity_m_s=(0.0, 0.0, 0.0)), True
+            # climb at MPC_TKO_SPEED, then capture the altitude with the position loop
+            dz = self._hold_target[2] - self.est_position_m()[2]
+            vz = max(-p["MPC_TKO_SPEED"], min(p["MPC_TKO_SPEED"], dz * self.params["MPC_TKO_SPEED"]))
+            return Setpoint(position_m=(self._hold_target[0], self._hold_target[1], math.nan),
+                            velocity_m_s=(0.0, 0.0, vz), yaw_rad=self._hold_yaw), True
+        if self.mode == MODE_HOLD:
+            if self.landed_state == LANDED_ON_GROUND:
                 return Setpoint(velocity_m_s=(0.0, 0.0, 0.0)), True
             return Setpoint(position_m=tuple(self._hold_target), yaw_rad=self._hold_yaw), True
-        if self.mode == MODE_LAND or (self.mode == MODE_RTL and self._rtl_phase == "land"):
+        if self.mode in (MODE_LAND, MODE_POSCTL, MODE_ALTCTL, MODE_MANUAL) or (
+                self.mode == MODE_RTL and self._rtl_phase == "land"):
+            # manual modes without RC input: PX4 descends (failsafe "Descend")
             alt = self.rel_alt_m()
             vz = p["MPC_LAND_SPEED"] if alt < p["MPC_LAND_ALT2"] else p["MPC_Z_VEL_MAX_DN"]
             if self.global_ok:
@@ -391,15 +407,19 @@ class Autopilot:
             self.failsafe = True
             act = int(p["COM_OBL_RC_ACT"])
             self.events.append("Failsafe activated: no offboard")
-            # no RC in SITL: Position/Altitude/Manual (0, 1, 2) fall back to Hold as PX4 does
+            # PX4 (probed): with Position/Altitude/Manual (0, 1, 2) and no RC the heartbeat shows
+            # that manual mode, system status CRITICAL, and the vehicle descends and lands
             if act == 3:
                 self.rtl()
             elif act == 4:
                 self.land()
+            elif act == 5:
+                self._enter_hold()
             elif act == 7:
                 self.disarm(force=True)
             else:
-                self._enter_hold()
+                self.mode = {0: MODE_POSCTL, 1: MODE_ALTCTL, 2: MODE_MANUAL}.get(act, MODE_POSCTL)
+                self._hold_target = self.est_position_m().copy()
             if self.mode == MODE_OFFBOARD:
                 self.land()
         if not self.global_ok and self.in_air and self.mode in (MODE_HOLD, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF):
@@ -433,15 +453,17 @@ class Autopilot:
         self.baro.step(dt_s)
         s = self.vehicle.state
         # navigation filter: follow the GNSS error while it is available, drift without it
+        # (height from the barometer, as PX4's EKF2_HGT_REF = baro)
         if self.gnss.available(self.t_s):
             self._last_gnss_s = self.t_s
             a = 1.0 - math.exp(-dt_s / 1.5)
-            self.est_err_m += a * (self.gnss.error_m() - self.est_err_m)
+            self.est_err_m[:2] += a * (self.gnss.error_m()[:2] - self.est_err_m[:2])
             self.global_ok = True
         else:
             self.est_err_m[:2] += 0.3 * math.sqrt(dt_s) * self._rng.standard_normal(2)
             if self.t_s - self._last_gnss_s > p["EKF2_NOAID_TOUT"] * 1e-6:
                 self.global_ok = False
+        self.est_err_m[2] = -self.baro.offset_m
         self._failsafes()
         sp, thrust = self._setpoint()
         # setpoint from the estimated frame into the true frame of the physics
@@ -467,7 +489,8 @@ class Autopilot:
                 self._flew = True
             if self.landed_state == LANDED_ON_GROUND:
                 self.landed_state = LANDED_TAKEOFF if self.mode == MODE_TAKEOFF else LANDED_IN_AIR
-            if self.mode == MODE_LAND or (self.mode == MODE_RTL and self._rtl_phase == "land"):
+            if self.mode in (MODE_LAND, MODE_POSCTL, MODE_ALTCTL, MODE_MANUAL) or (
+                    self.mode == MODE_RTL and self._rtl_phase == "land"):
                 self.landed_state = LANDED_LANDING
             elif self.landed_state == LANDED_LANDING:
                 self.landed_state = LANDED_IN_AIR

@@ -38,10 +38,10 @@ class ControlLimits:
     xy_p: float = 0.95                    # MPC_XY_P [1/s]
     z_p: float = 1.0                      # MPC_Z_P [1/s]
     xy_vel_p: float = 1.8                 # MPC_XY_VEL_P_ACC [1/s]
-    xy_vel_i: float = 0.4                 # MPC_XY_VEL_I_ACC [1/s^2]
+    xy_vel_i: float = 0.2                 # MPC_XY_VEL_I_ACC [1/s^2] (PX4 0.4; SIH-like creep)
     z_vel_p: float = 4.0                  # MPC_Z_VEL_P_ACC [1/s]
     z_vel_i: float = 2.0                  # MPC_Z_VEL_I_ACC [1/s^2]
-    drag_per_s: float = 0.25              # linear drag coefficient / mass [1/s]
+    drag_per_s: float = 0.3               # linear drag coefficient / mass [1/s]
 
     def __post_init__(self) -> None:
         for name in ("xy_vel_max_m_s", "z_vel_max_up_m_s", "z_vel_max_dn_m_s",
@@ -218,14 +218,14 @@ class Multirotor:
             kp = np.array([lim.xy_vel_p, lim.xy_vel_p, lim.z_vel_p])
             ki = np.array([lim.xy_vel_i, lim.xy_vel_i, lim.z_vel_i])
             acc_cmd = kp * err + self._vel_int
-            # drag compensation the integrator would learn: feed it forward from velocity only
-            acc_cmd = acc_cmd + lim.drag_per_s * s.velocity_m_s
+            # no drag feed-forward: like PX4 the integrator has to learn it, so a velocity leg
+            # first settles ~15 % short and then creeps up (as measured on PX4 SIH)
             hor = _clip_norm(acc_cmd[:2], min(lim.acc_hor_max_m_s2,
                                               GRAVITY_M_S2 * math.tan(math.radians(lim.tilt_max_deg))))
             saturated = not np.allclose(hor, acc_cmd[:2])
             acc_cmd[:2] = hor
             acc_cmd[2] = min(max(acc_cmd[2], -lim.acc_up_max_m_s2), lim.acc_down_max_m_s2)
-            if not saturated and float(np.linalg.norm(err)) < 0.5:
+            if not saturated:
                 self._vel_int = np.clip(self._vel_int + ki * err * dt_s, -3.0, 3.0)
             # jerk limit on the applied acceleration
             d_acc = _clip_norm(acc_cmd - s.accel_m_s2, lim.jerk_max_m_s3 * dt_s)

@@ -50,7 +50,6 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: 0.05,
     mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS: 1.0,
 }
-_GIMBAL_MSGS = {mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS, mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS}
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = (
     mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_TEMPORARILY_REJECTED, mav.MAV_RESULT_DENIED,
@@ -164,10 +163,11 @@ class Px4Link:
     def _base_mode(self) -> int:
         ap = self.ap
         m = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if ap.mode[0] in (3, 4, 6):
-            m |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+        # as PX4 sends it (probed): HOLD 29, OFFBOARD 145 armed, POSCTL 209 armed
         if ap.mode[0] == 4:
-            m |= mav.MAV_MODE_FLAG_AUTO_ENABLED
+            m |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
+        if ap.mode[0] in (1, 2, 3):
+            m |= mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         if ap.armed:
             m |= mav.MAV_MODE_FLAG_SAFETY_ARMED
         return m
@@ -207,7 +207,7 @@ class Px4Link:
                                    fix.satellites, int(h * 1000), int(fix.eph_m * 1000),
                                    int(fix.epv_m * 1000), 300, 0, 0)
             else:
-                m.gps_raw_int_send(self._usec(), 0, 0, 0, 0, 9999, 9999, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+                m.gps_raw_int_send(self._usec(), mav.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 9999, 9999, 0, 0, 0, 0, 0, 0, 0, 0, 0)
         elif msgid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             if not ap.global_ok:
                 return True      # PX4 stops publishing the global position when it is invalid
@@ -255,17 +255,21 @@ class Px4Link:
                     | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
             m.autopilot_version_send(caps, (1 << 24) | (16 << 16) | (0xFF), 0, 0, 0, [0] * 8, [0] * 8,
                                      [0] * 8, 0, 0, 0x1234567 + self.sysid)
-        elif msgid == mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION:
+        elif msgid in (mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION, mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION):
             caps = (mav.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS | mav.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_AXIS
                     | mav.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_FOLLOW | mav.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_LOCK
                     | mav.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_FOLLOW)
             g = ap.gimbal
-            self.gmav.gimbal_manager_information_send(
-                self._boot_ms(), caps, GIMBAL_COMPID, 0.0, 0.0, math.radians(g.PITCH_RANGE_DEG[0]),
-                math.radians(g.PITCH_RANGE_DEG[1]), math.radians(g.YAW_RANGE_DEG[0]),
-                math.radians(g.YAW_RANGE_DEG[1]))
+            lim = (0.0, 0.0, math.radians(g.PITCH_RANGE_DEG[0]), math.radians(g.PITCH_RANGE_DEG[1]),
+                   math.radians(g.YAW_RANGE_DEG[0]), math.radians(g.YAW_RANGE_DEG[1]))
+            if msgid == mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION:
+                # PX4 architecture: the autopilot is the gimbal manager of device 154
+                m.gimbal_manager_information_send(self._boot_ms(), caps, GIMBAL_COMPID, *lim)
+            else:
+                self.gmav.gimbal_device_information_send(self._boot_ms(), b"inspector", b"sim-gimbal", b"",
+                                                         1, 1, 0x154, caps & 0xFFFF, 0, *lim)
         elif msgid == mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS:
-            self.gmav.gimbal_manager_status_send(self._boot_ms(), 0, GIMBAL_COMPID, *self._gimbal_primary, 0, 0)
+            m.gimbal_manager_status_send(self._boot_ms(), 0, GIMBAL_COMPID, *self._gimbal_primary, 0, 0)
         elif msgid == mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS:
             g = ap.gimbal
             q = quat_from_euler(0.0, math.radians(g.pitch_deg), math.radians(g.yaw_rel_deg))
@@ -368,7 +372,8 @@ class Px4Link:
         else:
             p += [msg.param5, msg.param6, msg.param7]
         gimbal_cmds = (mav.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE)
-        if comp == GIMBAL_COMPID and cmd not in gimbal_cmds and cmd != mav.MAV_CMD_REQUEST_MESSAGE:
+        if comp == GIMBAL_COMPID and cmd not in gimbal_cmds and cmd not in (
+                mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_SET_MESSAGE_INTERVAL):
             self._ack(msg, UNSUPPORTED, GIMBAL_COMPID)
             return
         if comp not in (0, 1, GIMBAL_COMPID):
@@ -412,18 +417,15 @@ class Px4Link:
             self._ack(msg, ap.set_mode((_int(p[1]), _int(p[2]))))
         elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
             want = _int(p[0], -1)
-            if comp == GIMBAL_COMPID or (want in (mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION,)
-                                         and comp == GIMBAL_COMPID):
-                if want in _GIMBAL_MSGS or want == mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION:
-                    self._ack(msg, ACCEPTED, GIMBAL_COMPID)
+            if comp == GIMBAL_COMPID:
+                ok = want in (mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION,
+                              mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS)
+                self._ack(msg, ACCEPTED if ok else UNSUPPORTED, GIMBAL_COMPID)
+                if ok:
                     self.send(want)
-                else:
-                    self._ack(msg, UNSUPPORTED, GIMBAL_COMPID)
                 return
-            if want == mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION or want in _GIMBAL_MSGS:
-                self._ack(msg, UNSUPPORTED)      # the autopilot itself is no gimbal manager
-                return
-            ok = want != mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION and self._can_send(want)
+            ok = self._can_send(want) and want not in (mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION,
+                                                       mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS)
             self._ack(msg, ACCEPTED if ok else UNSUPPORTED)
             if ok:
                 self.send(want)
@@ -468,7 +470,9 @@ class Px4Link:
             self._ack(msg, UNSUPPORTED)
 
     def _can_send(self, msgid: int) -> bool:
-        return msgid in DEFAULT_INTERVALS_S or msgid in (mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,)
+        return msgid in DEFAULT_INTERVALS_S or msgid in (
+            mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION,
+            mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION)
 
     def _inject_failure(self, unit: int, ftype: int) -> int:
         """MAV_CMD_INJECT_FAILURE as PX4 (needs SYS_FAILURE_EN = 1)."""

@@ -39,7 +39,7 @@ class GnssModel:
     seed : random seed
     """
 
-    def __init__(self, noise_m: float = 0.3, bias_sigma_m: float = 0.8, bias_tau_s: float = 120.0,
+    def __init__(self, noise_m: float = 0.3, bias_sigma_m: float = 0.8, bias_tau_s: float = 300.0,
                  vel_noise_m_s: float = 0.05, dropout_per_s: float = 0.0, seed: int = 1) -> None:
         if noise_m < 0 or bias_sigma_m < 0 or bias_tau_s <= 0 or dropout_per_s < 0:
             raise ValueError("GnssModel: noise_m, bias_sigma_m, dropout_per_s >= 0 and bias_tau_s > 0")
