@@ -221,3 +221,35 @@ def test_defects_csv_round_trip_and_seeding(plant):
     d = [x for x in tw.defects if x.kind == "open_module"][0]
     g = float(tw.modules.poa_w_m2[plant.index(d.module_id)])
     assert abs(d.delta_k - 0.18 * g / (25.0 + 6.84 * 2.0)) < 1e-9
+
+
+def test_thermal_flight_folder_is_a_valid_flight_with_radiometric_frames(tmp_path):
+    import cv2
+
+    from inspector.cli import main
+    from inspector.record import read_flight
+    from sitl.thermal import read_defects_csv
+
+    out = tmp_path / "ppa1t"
+    assert main(["dataset", "make", "ppa1-thermal", "--out", str(out), "--frames", "20", "--no-progress"]) == 0
+    fl = read_flight(out)
+    assert fl.camera.width == 640 and fl.camera.height == 512 and len(fl.frames) == 20
+    img = fl.load_frame(2)
+    assert img.shape[:2] == (512, 640)
+    dn = cv2.imread(str(out / "frames_radiometric" / "000002.png"), cv2.IMREAD_UNCHANGED)
+    assert dn.dtype == np.uint16 and dn.shape == (512, 640)
+    t_c = celsius_from_dn(dn)
+    assert 10.0 < float(np.median(t_c)) < 70.0
+    defects = read_defects_csv((out / "truth" / "defects.csv").read_text())
+    assert sorted(d.kind for d in defects) == ["hot_cell", "hot_substring", "open_module", "pid"]
+    from inspector.plant import load_plant
+
+    plant = load_plant(fl.plant_path)
+    assert all(plant.module(d.module_id).row == fl.inspected_row for d in defects)
+    assert fl.truth is not None and len(fl.truth.pose_frame) == 20
+    n_vis = 0
+    for k in range(20):  # the pass starts before the first bench end: modules come into view later
+        ids, corners = fl.truth.visible_in(k)
+        n_vis += len(ids)
+        assert inside_image(fl.camera, corners.reshape(-1, 2)).all()
+    assert n_vis >= 1
