@@ -225,8 +225,9 @@ class Multirotor:
             saturated = not np.allclose(hor, acc_cmd[:2])
             acc_cmd[:2] = hor
             acc_cmd[2] = min(max(acc_cmd[2], -lim.acc_up_max_m_s2), lim.acc_down_max_m_s2)
-            if not saturated:
-                self._vel_int = np.clip(self._vel_int + ki * err * dt_s, -3.0, 3.0)
+            if not saturated:      # anti-windup: integrate near the setpoint only
+                gate = np.abs(err) < 1.0
+                self._vel_int = np.clip(self._vel_int + np.where(gate, ki * err * dt_s, 0.0), -3.0, 3.0)
             # jerk limit on the applied acceleration
             d_acc = _clip_norm(acc_cmd - s.accel_m_s2, lim.jerk_max_m_s3 * dt_s)
             s.accel_m_s2 = s.accel_m_s2 + d_acc
