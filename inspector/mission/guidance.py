@@ -207,6 +207,8 @@ class RateLimiter:
         if self._last is None:
             self._last, self._t_s = target, t_s
             return target
+        if self._t_s is None:  # after reset(value): continue from value
+            self._t_s = t_s
         dt = max(1e-3, t_s - self._t_s)
         step = target - self._last
         n = float(np.linalg.norm(step))

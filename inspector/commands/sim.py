@@ -1,0 +1,131 @@
+"""`inspector sim MISSION.toml`: the whole mission, closed loop, on the embedded simulator.
+
+The mission's plant is the TRUTH the simulated camera renders; the application gets the world's
+perturbed model (H-Alt-like offset, [sim.model_offset]), written as the run's plant.geojson.
+The simulator process starts with home at the plan's take-off point, the sim camera renders
+from the true pose, and the same controller as `inspector fly` flies the plan over MAVLink.
+
+Writes the run folder (DESIGN.md "Outputs of a run") with summary.json, report.md/png,
+coverage.geojson, patches/ and its own flight folder (flight/: processed frames, telemetry,
+truth) that `inspector replay` / `inspector eval` can score. Exit 0 only when the vehicle
+landed and the coverage reached the mission's threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger("inspector.sim")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", type=Path, help="mission TOML (missions/ppa1.toml)")
+    parser.add_argument("--headless", action="store_true", help="log lines instead of the live dashboard")
+    parser.add_argument("--out", type=Path, help="run folder (default: <output.runs_dir>/<utc>-<name>)")
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                        help="KIND[:VALUE]@T, T seconds after the first row inspection starts; kinds: gnss_off, "
+                             "gnss_jump, link_loss, camera_stall, gust, battery_low, vision_loss, app_stall "
+                             "(see sitl/compose.py)")
+    parser.add_argument("--detector", choices=("unet", "yolo", "edge"),
+                        help="detector (default: the mission's detector.method)")
+    parser.add_argument("--no-frames", action="store_true", help="do not record the processed frames (flight/frames)")
+
+
+def preflight(args: argparse.Namespace):
+    """Config, plant, world, plan, detector, faults: everything checked before anything flies."""
+    import numpy as np
+
+    from inspector.config import load_mission
+    from inspector.errors import PlanningError
+    from inspector.mission.inspection import build_detector
+    from inspector.mission.planner import planner_from_mission
+    from inspector.plant import load_plant
+    from sitl.compose import make_world, parse_mission_fault
+
+    cfg = load_mission(args.mission)
+    faults = [parse_mission_fault(f) for f in args.fault]
+    truth = load_plant(cfg.mission.plant)
+    world = make_world(truth, cfg)
+    model = world.model
+    cam = cfg.camera.camera_model()
+    planner = planner_from_mission(cfg, model)
+    plan = planner.plan(cfg.mission.time)
+    if not plan.ok:
+        raise PlanningError(plan.refusal_message())
+    if not plan.rows:
+        raise PlanningError(f"{args.mission}: the plan has no rows to fly")
+    method = args.detector or cfg.detector.method
+    detector = build_detector(cfg, method, cam, model)
+    home_model = np.asarray(plan.home_m, float)
+    home_true = world.offset.r_model_from_true.T @ (home_model - world.offset.t_model_from_true_m)
+    return cfg, world, model, cam, plan, method, detector, faults, home_true
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import math
+    import time
+
+    import numpy as np
+
+    from inspector.mission.controller import MissionRun, execute
+    from inspector.runfolder import new_run_dir
+    from sitl.compose import SimSession
+
+    cfg, world, model, cam, plan, method, detector, faults, home_true = preflight(args)
+    run_dir = new_run_dir(cfg.output.runs_dir, cfg.name, args.out)
+    (run_dir / "truth").mkdir(exist_ok=True)
+    world.save_offset(run_dir / "truth" / "offset.json")
+    rtl_alt = float(max(rp.anchor_view_m[2] for rp in plan.rows) - plan.home_m[2]) + 3.0
+    sim_faults = []
+    session = SimSession(world, cam, home_true, cfg, run_dir / "sim.log", rtl_alt_m=max(8.0, rtl_alt))
+    log.info("run folder %s; detector %s; %d row(s); faults: %s", run_dir, method, len(plan.rows),
+             ", ".join(f.spec for f in faults) or "none")
+
+    async def inject(ctl) -> None:
+        if not faults:
+            return
+        while ctl.sh.phase != "inspect":
+            await asyncio.sleep(0.05)
+        t0 = time.monotonic()
+        for f in sorted(faults, key=lambda f: f.t_after_row_s):
+            while time.monotonic() - t0 < f.t_after_row_s:
+                await asyncio.sleep(0.02)
+            if f.kind == "app_stall":
+                ctl.app_stall(f.value)
+            elif f.kind == "vision_loss":
+                session.camera.blank_until_s = time.monotonic() + f.value
+                ctl.event(f"FAULT vision_loss {f.value:g} s (camera sees nothing)")
+            else:
+                reply = await asyncio.to_thread(session.send_fault, f.sim_line())
+                ctl.event(f"FAULT {f.spec} -> simulator: {reply}")
+
+    with session:
+        session.start()
+        from inspector.plant import save_plant
+
+        save_plant(world.truth, run_dir / "truth" / "plant_truth.geojson")
+        mr = MissionRun(cfg, model, plan, cam, detector, method, session.camera, run_dir, headless=args.headless,
+                        truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
+                        faults=[f.spec for f in faults])
+        try:
+            result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
+        except KeyboardInterrupt:
+            log.warning("interrupted; the run folder %s holds what was recorded", run_dir)
+            return 130
+    from inspector.mission.report import truth_check, write_summary
+
+    s = dict(summary)
+    s.update(truth_check(run_dir))
+    tot = s["modules_total"]
+    if "modules_with_verified_patch" in s and tot:
+        s["coverage_verified"] = round(s["modules_with_verified_patch"] / tot, 4)
+    write_summary(run_dir, s)
+    log.info("outcome %s | landed %s | coverage %.1f%% (%d/%d) | standoff RMS %s m | view p95 %s deg | "
+             "setpoints %s Hz, p99 gap %s s", s["outcome"], s["landed"], 100 * s["coverage"],
+             s["modules_with_valid_patch"], s["modules_total"], s["standoff_rms_m"], s["view_angle_err_p95_deg"],
+             s["setpoint_rate_hz"], s["setpoint_gap_p99_s"])
+    print(f"run folder: {run_dir}")
+    return 0 if s["success"] else 1

@@ -1,0 +1,842 @@
+"""The asyncio mission controller (DESIGN.md "Mission controller").
+
+States, in order::
+
+    preflight (config, plant, weights, plan window: done by the caller; vehicle health here)
+    -> takeoff -> per row: GNSS transit to the anchor view point
+                   -> anchor confirmation (bench end seen + PnP for N frames, else a bounded
+                      search along the row, else abort)
+                   -> vision-closed-loop row inspection (carrot along the planned track in the
+                      MODEL frame, shifted into the vehicle frame by the vision offset)
+    -> return (RTL) and land
+
+Loops, one task each in a TaskGroup: telemetry (latest value -> history + telemetry.csv),
+camera (latest frame), localizer (detector + association + EPnP/filter + patches in
+`asyncio.to_thread`, newest frame only), guidance (>= 20 Hz position + velocity feed-forward
+setpoints), safety (watchdogs -> HOLD / GNSS_ONLY / RTL / LAND), dashboard, and the sequencer.
+Every await has a timeout. `try/finally` always leaves the vehicle holding, landing or
+returning; Ctrl-C (CancelledError) holds, then returns.
+
+The controller never sees simulator truth: `truth_probe` (sim only) feeds the flight-quality
+metrics of the summary and the recorder, nothing else.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from inspector.dashboard import MissionSnapshot, SnapshotBox, run_dashboard
+from inspector.errors import InspectorError, VehicleError
+from inspector.estimation.localizer import TelemetrySample
+from inspector.geo import enu_to_ned
+from inspector.mission.guidance import (GuidanceParams, OffsetEstimator, RateLimiter, RowFollower, RowTrack,
+                                        make_setpoint)
+from inspector.mission.inspection import (AnchorConfirmation, FlightStats, FramePipeline, FrameResult,
+                                          RowGeometryMetrics, TelemetryHistory)
+from inspector.mission.planner import Plan, RowPlan
+from inspector.mission.safety import Action, SafetyMonitor, SafetyParams, VehicleSnapshot, Watchdog
+
+log = logging.getLogger("inspector.mission")
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    """Timing and tolerance of the mission state machine.
+
+    connect_timeout_s, ready_timeout_s : vehicle discovery and health gates [s]
+    takeoff_alt_m : take-off height above home before offboard (at least the first anchor's
+        height is used when higher) [m]
+    transit_tol_m : arrival tolerance at a transit target (in the vehicle frame) [m]
+    anchor_frames : consecutive frames confirming the bench end [-]
+    anchor_timeout_s : time at the anchor view point before the search starts [s]
+    anchor_search_m : bounded search: +- this far along the row axis [m]
+    anchor_search_s : duration of the search before aborting [s]
+    row_timeout_factor : a row may take this many times its planned duration (+30 s) [-]
+    land_timeout_s : wait for landed and disarmed [s]
+    gnss_loss_land_s : GNSS lost this long in the air -> land [s]
+    offset_relock_n : this many consecutive rejected vision offsets re-lock the offset [-]
+    max_offset_m : a vision offset (model - GNSS camera position) larger than this is implausible
+        (model error + GNSS error budget; a neighbouring row is a row pitch away) and ignored [m]
+    """
+
+    connect_timeout_s: float = 30.0
+    ready_timeout_s: float = 60.0
+    takeoff_alt_m: float = 5.0
+    transit_tol_m: float = 0.8
+    anchor_frames: int = 3
+    anchor_timeout_s: float = 12.0
+    anchor_search_m: float = 4.0
+    anchor_search_s: float = 25.0
+    row_timeout_factor: float = 3.0
+    land_timeout_s: float = 180.0
+    gnss_loss_land_s: float = 5.0
+    offset_relock_n: int = 6
+    max_offset_m: float = 6.0
+
+
+@dataclass(frozen=True, slots=True)
+class MissionResult:
+    """What happened (the summary is built from it)."""
+
+    outcome: str  # "completed" or "aborted: <reason>" / "rtl: <reason>" / "land: <reason>"
+    landed: bool
+    rows_done: tuple[int, ...]
+    events: tuple[str, ...]
+    stats: FlightStats
+    duration_s: float
+    frames_processed: int
+
+
+@dataclass(slots=True)
+class _Shared:
+    """State shared by the loops (each field has one writer)."""
+
+    phase: str = "preflight"
+    mode: str = "vision"  # vision | hold | gnss_only
+    target_model_m: np.ndarray | None = None
+    target_speed_m_s: float = 2.0
+    yaw_deg: float = 0.0
+    gimbal_pitch_deg: float = -45.0
+    follower: RowFollower | None = None
+    inspecting: bool = False
+    save_patches: bool = False
+    last_result: FrameResult | None = None
+    results: asyncio.Queue | None = None
+    abort: str | None = None  # action name: "rtl" / "land"
+    abort_reason: str = ""
+    decision_action: Action = Action.CONTINUE
+    decision_reason: str = ""
+    gnss_lost_since: float | None = None
+    setpoint_rate_hz: float = 0.0
+    proc_fps: float = 0.0
+    modules_done: int = 0
+    row: int | None = None
+
+
+class MissionController:
+    """Flies a `Plan` with a connected vehicle and a frame source.
+
+    Parameters
+    ----------
+    cfg : MissionConfig
+    plant : the model plant (what the app was given)
+    plan : the plan (consumed unchanged)
+    pipeline : FramePipeline (detector, association, localizer, patches, recorders)
+    camera : FrameSource (started/stopped by the caller)
+    run : RunWriter (events.log, telemetry.csv)
+    flight : FlightFolderWriter (telemetry of the run's flight folder) or None
+    params : ControllerParams
+    headless : log lines instead of the rich dashboard
+    truth_probe : sim only: () -> true camera position in the model frame (metrics only)
+    on_phase : optional callback(phase) (the sim uses it to time fault injection)
+    app_faults : optional async callable(kind, value) the sequencer offers for app-side faults
+    """
+
+    def __init__(self, cfg, plant, plan: Plan, pipeline: FramePipeline, camera, run, flight=None,
+                 params: ControllerParams = ControllerParams(), headless: bool = True,
+                 truth_probe: Callable[[], np.ndarray | None] | None = None,
+                 on_phase: Callable[[str], None] | None = None) -> None:
+        self.cfg, self.plant, self.plan = cfg, plant, plan
+        self.pipeline, self.camera, self.run, self.flight = pipeline, camera, run, flight
+        self.p = params
+        self.headless = headless
+        self.truth_probe = truth_probe
+        self.on_phase = on_phase
+        g = cfg.guidance
+        self.gp = GuidanceParams(setpoint_rate_hz=g.setpoint_rate_hz)
+        s = cfg.safety
+
+        def opt(*names, default):
+            for n in names:
+                if hasattr(s, n):
+                    return getattr(s, n)
+            return default
+
+        self.sp = SafetyParams(pose_timeout_s=s.pose_timeout_s, camera_timeout_s=opt("camera_timeout_s", default=1.5),
+                               loop_stall_s=s.loop_stall_s,
+                               telemetry_timeout_s=opt("telemetry_timeout_s", "link_loss_s", default=2.0),
+                               vision_loss_hold_s=opt("vision_loss_hold_s", "vision_reacquire_s", default=4.0),
+                               vision_loss_action=opt("vision_loss_action", "vision_loss", default="hold_then_gnss"),
+                               battery_rtl_pct=s.battery_rtl_pct,
+                               battery_land_pct=opt("battery_land_pct", default=8.0),
+                               geofence_radius_m=cfg.planner.geofence_radius_m or 1000.0,
+                               max_alt_m=cfg.planner.max_height_m)
+        self.watchdog = Watchdog()
+        self.monitor = SafetyMonitor(self.sp, self.watchdog, vision_required=False)
+        self.offset = OffsetEstimator(self.gp.offset_tau_s, self.gp.max_offset_jump_m)
+        self.tel_hist = TelemetryHistory()
+        self.stats = FlightStats(err_source="truth" if truth_probe is not None else "estimate")
+        self.sh = _Shared()
+        self.box = SnapshotBox(MissionSnapshot(mission=cfg.name))
+        self.events: list[str] = []
+        self.t0 = time.monotonic()
+        self.home_model_m: np.ndarray | None = None
+        self.vehicle = None
+        self._stop = asyncio.Event()
+        self._limiter = RateLimiter(self.cfg.planner.transit_speed_m_s)
+        self._rejects_in_row = 0
+        self._last_sp = None
+        self._rows_done: list[int] = []
+        self._row_metrics: RowGeometryMetrics | None = None
+        self._stall_until = 0.0
+        self._implausible = 0
+        pipeline.max_offset_m = params.max_offset_m
+
+    # ------------------------------------------------------------------ helpers
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def event(self, text: str, level: int = logging.INFO) -> None:
+        line = f"[{self.now():7.1f} s] {text}"
+        self.events.append(line)
+        self.run.event(self.now(), text)
+        log.log(level, text)
+
+    def set_phase(self, phase: str) -> None:
+        self.sh.phase = phase
+        self.event(f"state -> {phase}")
+        if self.on_phase is not None:
+            self.on_phase(phase)
+
+    def _telemetry_sample(self) -> TelemetrySample | None:
+        L = self.vehicle.latest
+        if math.isnan(L.t_position_s):
+            return None
+        return TelemetrySample(L.t_position_s, L.lat_deg, L.lon_deg, L.abs_alt_m, L.vn_m_s, L.ve_m_s, L.vd_m_s,
+                               L.roll_deg, L.pitch_deg, L.yaw_deg, L.gimbal_roll_deg, L.gimbal_pitch_deg,
+                               L.gimbal_yaw_deg)
+
+    def cam_vehicle_now(self) -> np.ndarray | None:
+        """Camera position in the plant frame as the vehicle's GNSS/INS reports it [m]."""
+        L = self.vehicle.latest
+        if math.isnan(L.lat_deg):
+            return None
+        return np.asarray(self.plant.frame.to_enu(L.lon_deg, L.lat_deg, L.abs_alt_m), float).reshape(3)
+
+    def offset_now(self) -> np.ndarray:
+        return self.offset.offset_m if self.offset.offset_m is not None else np.zeros(3)
+
+    def app_stall(self, seconds: float) -> None:
+        """Fault injection: block the event loop like a hung application would."""
+        self.event(f"FAULT app_stall {seconds:g} s (event loop blocked)", logging.WARNING)
+        time.sleep(seconds)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ------------------------------------------------------------------ loops
+    async def _telemetry_loop(self) -> None:
+        last = math.nan
+        while not self._stop.is_set():
+            s = self._telemetry_sample()
+            if s is not None and s.t_s != last:
+                last = s.t_s
+                self.watchdog.beat("telemetry")
+                self.tel_hist.add(s)
+                rel = s.t_s - self.t0
+                self.run.telemetry(rel, s.lat_deg, s.lon_deg, s.alt_m, (s.vn_m_s, s.ve_m_s, s.vd_m_s),
+                                   (s.roll_deg, s.pitch_deg, s.yaw_deg),
+                                   (s.gimbal_roll_deg, s.gimbal_pitch_deg, s.gimbal_yaw_deg))
+                if self.flight is not None:
+                    from inspector.record import TelemetrySample as RecSample
+
+                    self.flight.add_telemetry(RecSample(s.t_s, s.lat_deg, s.lon_deg, s.alt_m, s.vn_m_s, s.ve_m_s,
+                                                        s.vd_m_s, s.roll_deg, s.pitch_deg, s.yaw_deg % 360.0,
+                                                        s.gimbal_roll_deg, s.gimbal_pitch_deg,
+                                                        s.gimbal_yaw_deg % 360.0 if math.isfinite(s.gimbal_yaw_deg) else s.gimbal_yaw_deg))
+                self._metrics_sample(s)
+            await asyncio.sleep(0.02)
+
+    def _metrics_sample(self, s: TelemetrySample) -> None:
+        if not self.sh.inspecting or self._row_metrics is None:
+            return
+        cam_true = self.truth_probe() if self.truth_probe is not None else None
+        t = s.t_s - self.t0
+        if cam_true is not None:
+            p = cam_true
+        else:
+            r = self.sh.last_result
+            if r is None or r.estimate.pose is None:
+                return
+            p = r.estimate.pose.position_m
+        e_s, e_v, _ = self._row_metrics.errors(p)
+        self.stats.err_t_s.append(t)
+        self.stats.standoff_err_m.append(e_s)
+        self.stats.view_err_deg.append(e_v)
+        # the same flight without the vision offset (the vehicle tracks its setpoint in its own
+        # GNSS frame, so a GNSS-only setpoint moves the true camera by +offset)
+        e_g, _, _ = self._row_metrics.errors(p + self.offset_now())
+        self.stats.standoff_err_gnss_only_m.append(e_g)
+        self.stats.track_true_m.append((t, *[float(v) for v in p]))
+
+    async def _camera_loop(self) -> None:
+        last = -1
+        while not self._stop.is_set():
+            f = self.camera.latest(last)
+            if f is not None:
+                last = f.index
+                self.watchdog.beat("camera")
+                self._frame = f
+            await asyncio.sleep(0.01)
+
+    async def _localizer_loop(self) -> None:
+        period = 1.0 / self.cfg.camera.processing_fps
+        done = -1
+        t_last = -math.inf
+        rate = []
+        while not self._stop.is_set():
+            self.watchdog.beat("localizer")
+            f = getattr(self, "_frame", None)
+            now = time.monotonic()
+            busy = self.sh.phase.startswith(("anchor", "inspect", "row"))
+            if f is None or f.index <= done or now - t_last < period * 0.98 or self.pipeline.localizer is None \
+                    or not busy:
+                await asyncio.sleep(0.01)
+                continue
+            done = f.index
+            t_last = now
+            tel = self.tel_hist.at(f.t_s)
+            save = self.sh.save_patches
+            job = asyncio.ensure_future(asyncio.to_thread(self.pipeline.process, f, tel, save))
+            t_job = time.monotonic()
+            while not job.done() and time.monotonic() - t_job < 10.0:
+                # the loop is alive while CV runs in its thread; stale vision is the pose watchdog's job
+                self.watchdog.beat("localizer")
+                await asyncio.wait({job}, timeout=0.1)
+            if not job.done():
+                self.event("localizer: frame took > 10 s, result dropped", logging.WARNING)
+                continue
+            r: FrameResult = job.result()
+            self.watchdog.beat("localizer")
+            rate.append(now)
+            rate = [x for x in rate if now - x < 5.0]
+            self.sh.proc_fps = (len(rate) - 1) / max(rate[-1] - rate[0], 1e-3) if len(rate) > 1 else 0.0
+            self.stats.detector_ms.append(r.detector_ms)
+            self.stats.frame_t_s.append(r.t_s - self.t0)
+            est = r.estimate
+            plausible = False
+            if est.status == "pnp" and est.pose is not None and r.cam_vehicle_m is not None:
+                meas = est.pose.position_m - r.cam_vehicle_m
+                plausible = bool(np.linalg.norm(meas) <= self.p.max_offset_m)
+                if not plausible:
+                    self._implausible += 1
+                    if self._implausible in (1, 10, 100):
+                        self.event(f"vision pose implies an offset of {np.linalg.norm(meas):.1f} m from GNSS "
+                                   f"(> {self.p.max_offset_m:g} m): ignored (wrong row or association?)",
+                                   logging.WARNING)
+            r = dataclasses.replace(r, plausible=plausible)
+            if plausible:
+                self.watchdog.beat("pose")
+                if r.cam_vehicle_m is not None:
+                    ok = self.offset.update(r.t_s, est.pose.position_m, r.cam_vehicle_m)
+                    if ok:
+                        self._rejects_in_row = 0
+                    else:
+                        self._rejects_in_row += 1
+                        if self._rejects_in_row >= self.p.offset_relock_n:
+                            new = est.pose.position_m - r.cam_vehicle_m
+                            self.event(f"vision offset re-locked after {self._rejects_in_row} consistent rejections: "
+                                       f"{np.round(self.offset_now(), 2).tolist()} -> {np.round(new, 2).tolist()} m",
+                                       logging.WARNING)
+                            self.offset.reset(None)
+                            self.offset.update(r.t_s, est.pose.position_m, r.cam_vehicle_m)
+                            self._rejects_in_row = 0
+                    self.stats.offset_m.append((r.t_s - self.t0, *[float(v) for v in self.offset_now()]))
+            if est.pose is not None:
+                self.stats.track_est_m.append((r.t_s - self.t0, *[float(v) for v in est.pose.position_m]))
+            self.sh.last_result = r
+            if self.sh.results is not None:
+                if self.sh.results.full():
+                    self.sh.results.get_nowait()
+                self.sh.results.put_nowait(r)
+            if self.pipeline.patch_store is not None:
+                done_ids = self.pipeline.patch_store.modules_with_valid_patch & self.pipeline.inspect_ids
+                self.sh.modules_done = len(done_ids)
+
+    def _setpoint(self, now_s: float):
+        """The setpoint of this tick (vehicle NED) for the current phase, or None (not in offboard)."""
+        sh = self.sh
+        off = self.offset_now()
+        cam_v = self.cam_vehicle_now()
+        if sh.phase == "inspect" and sh.follower is not None:
+            cam_model = cam_v + off if cam_v is not None else None
+            sh.follower.hold(sh.mode == "hold")
+            p_model, v_model = sh.follower.step(now_s, cam_model)
+            p_lim = self._limiter(now_s, p_model)
+            if np.linalg.norm(p_lim - p_model) > 1e-3:
+                v_model = v_model * 0.0  # re-targeting: no feed-forward until caught up
+            return make_setpoint(p_lim, v_model, off, self.home_model_m, sh.yaw_deg, sh.gimbal_pitch_deg)
+        if sh.target_model_m is not None:
+            p_lim = self._limiter(now_s, sh.target_model_m)
+            return make_setpoint(p_lim, np.zeros(3), off, self.home_model_m, sh.yaw_deg, sh.gimbal_pitch_deg)
+        return None
+
+    async def _guidance_loop(self) -> None:
+        from inspector.mission.vehicle import NedSetpoint
+
+        period = 1.0 / self.gp.setpoint_rate_hz
+        next_t = time.monotonic()
+        sent = []
+        while not self._stop.is_set():
+            self.watchdog.beat("guidance")
+            now = time.monotonic()
+            if self.vehicle.offboard_active:
+                sp = self._setpoint(now)
+                if sp is not None:
+                    ned = NedSetpoint(sp.north_m, sp.east_m, sp.down_m, sp.yaw_deg, sp.vn_m_s, sp.ve_m_s, sp.vd_m_s)
+                    try:
+                        await self.vehicle.set_position_velocity_ned(ned, timeout_s=0.5)
+                        t = time.monotonic()
+                        self.stats.setpoint_t_s.append(t)
+                        self._last_sp = sp
+                        sent.append(t)
+                    except VehicleError as e:
+                        self.event(f"setpoint not sent: {e}", logging.WARNING)
+            sent = [x for x in sent if now - x < 2.0]
+            self.sh.setpoint_rate_hz = (len(sent) - 1) / max(sent[-1] - sent[0], 1e-3) if len(sent) > 1 else 0.0
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:
+                next_t = time.monotonic()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    async def _safety_loop(self) -> None:
+        last_reason = ""
+        while not self._stop.is_set():
+            L = self.vehicle.latest
+            vs = None
+            if self.home_model_m is not None and not math.isnan(L.lat_deg):
+                cam_v = self.cam_vehicle_now()
+                d = cam_v - self.home_model_m
+                vs = VehicleSnapshot(L.battery_pct if math.isfinite(L.battery_pct) else 100.0,
+                                     float(np.hypot(d[0], d[1])), float(d[2]), L.gnss_ok, L.in_air)
+            dec = self.monitor.evaluate(vs)
+            sh = self.sh
+            # GNSS loss in the air: hold, land if it does not come back
+            if vs is not None and L.in_air and not L.gnss_ok:
+                if sh.gnss_lost_since is None:
+                    sh.gnss_lost_since = time.monotonic()
+                    self.event("GNSS lost: holding", logging.WARNING)
+                elif time.monotonic() - sh.gnss_lost_since > self.p.gnss_loss_land_s and sh.abort is None:
+                    self._abort("land", f"GNSS lost for more than {self.p.gnss_loss_land_s:g} s")
+            elif sh.gnss_lost_since is not None and L.gnss_ok:
+                sh.gnss_lost_since = None
+                self.event("GNSS back")
+            sh.decision_action, sh.decision_reason = dec.action, dec.reason
+            if dec.reason != last_reason and dec.reason:
+                self.event(f"safety: {dec.action.value}: {dec.reason}",
+                           logging.WARNING if dec.action != Action.CONTINUE else logging.INFO)
+            last_reason = dec.reason
+            if dec.action in (Action.RTL, Action.LAND) and sh.abort is None and sh.phase not in ("preflight", "landing"):
+                self._abort(dec.action.value, dec.reason)
+            if sh.phase == "inspect":
+                if dec.action == Action.HOLD or sh.gnss_lost_since is not None:
+                    sh.mode = "hold"
+                elif dec.action == Action.GNSS_ONLY:
+                    if sh.mode != "gnss_only":
+                        self.event("continuing the row on GNSS with the last vision offset", logging.WARNING)
+                    sh.mode = "gnss_only"
+                else:
+                    sh.mode = "vision"
+            self._snapshot()
+            await asyncio.sleep(0.1)
+
+    def _abort(self, action: str, reason: str) -> None:
+        self.sh.abort = action
+        self.sh.abort_reason = reason
+        self.event(f"ABORT -> {action}: {reason}", logging.WARNING)
+
+    def _snapshot(self) -> None:
+        L = self.vehicle.latest
+        r = self.sh.last_result
+        est = r.estimate if r is not None else None
+        se = self.stats.standoff_err_m[-1] if self.stats.standoff_err_m else math.nan
+        ve = self.stats.view_err_deg[-1] if self.stats.view_err_deg else math.nan
+        off = self.offset.offset_m
+        total = len(self.pipeline.inspect_ids) if self.pipeline.inspect_ids else 0
+        self.box.value = MissionSnapshot(
+            mission=self.cfg.name, state=self.sh.phase + ("" if self.sh.mode == "vision" else f" ({self.sh.mode})"),
+            flight_mode=L.flight_mode, armed=L.armed, in_air=L.in_air, battery_pct=L.battery_pct,
+            gnss="ok" if L.gnss_ok else "LOST", altitude_m=L.rel_alt_m,
+            speed_m_s=float(np.linalg.norm([L.vn_m_s, L.ve_m_s, L.vd_m_s])) if math.isfinite(L.vn_m_s) else math.nan,
+            vision_offset_m=None if off is None else tuple(float(v) for v in off),
+            detector=getattr(self.pipeline.detector, "name", "?"), detector_hz=self.sh.proc_fps,
+            detector_ms=r.detector_ms if r is not None else math.nan,
+            pose_source=est.status if est is not None else "-", eps_r_px=est.eps_r_px if est is not None else math.nan,
+            n_points=est.n_points if est is not None else 0, row=self.sh.row, bench=None,
+            modules_done=self.sh.modules_done, modules_total=total, standoff_err_m=se, view_angle_err_deg=ve,
+            setpoint_hz=self.sh.setpoint_rate_hz, elapsed_s=self.now(), events=tuple(self.events[-8:]))
+
+    # ------------------------------------------------------------------ sequencer
+    async def _wait(self, pred: Callable[[], bool], timeout_s: float, what: str) -> bool:
+        """Poll `pred` until true; False on abort; raises InspectorError on timeout."""
+        t0 = time.monotonic()
+        while True:
+            if self.sh.abort is not None:
+                return False
+            if pred():
+                return True
+            if time.monotonic() - t0 > timeout_s:
+                raise InspectorError(f"{what}: not reached within {timeout_s:.0f} s")
+            await asyncio.sleep(0.05)
+
+    def _vehicle_dist_to(self, p_model: np.ndarray) -> float:
+        cam_v = self.cam_vehicle_now()
+        if cam_v is None:
+            return math.inf
+        return float(np.linalg.norm((p_model - self.offset_now()) - cam_v))
+
+    async def _goto(self, p_model, speed_m_s: float, what: str, tol_m: float | None = None) -> bool:
+        self.sh.target_model_m = np.asarray(p_model, float)
+        self._limiter.max_rate_m_s = speed_m_s
+        d = self._vehicle_dist_to(self.sh.target_model_m)
+        timeout = 30.0 + 2.5 * d / max(speed_m_s, 0.1)
+        return await self._wait(lambda: self._vehicle_dist_to(self.sh.target_model_m) < (tol_m or self.p.transit_tol_m),
+                                timeout, what)
+
+    async def _sequence(self) -> str:
+        v = self.vehicle
+        sh = self.sh
+        first = self.plan.rows[0]
+        alt = max(self.p.takeoff_alt_m, min(first.anchor_view_m[2] - self.home_model_m[2], 30.0))
+        self.set_phase("takeoff")
+        await v.arm()
+        self.event("armed")
+        await v.takeoff(alt, timeout_s=60.0)
+        self.event(f"airborne at {v.latest.rel_alt_m:.1f} m")
+        # offboard from where we are (a setpoint first: stale setpoint = hold here)
+        here = self.cam_vehicle_now()
+        sh.yaw_deg = float(v.latest.yaw_deg)
+        sh.target_model_m = here.copy()
+        self._limiter.reset(here)
+        sp = self._setpoint(time.monotonic())
+        from inspector.mission.vehicle import NedSetpoint
+
+        await v.start_offboard(NedSetpoint(sp.north_m, sp.east_m, sp.down_m, sp.yaw_deg))
+        self.stats.offboard_spans.append([time.monotonic(), math.inf])
+        self.event("offboard started")
+        for rp in self.plan.rows:
+            if sh.abort is not None:
+                break
+            ok = await self._fly_row(rp)
+            if ok:
+                self._rows_done.append(rp.row)
+        return "completed" if sh.abort is None else f"{sh.abort}: {sh.abort_reason}"
+
+    async def _fly_row(self, rp: RowPlan) -> bool:
+        sh, v = self.sh, self.vehicle
+        sh.row = rp.row
+        self._row_metrics = RowGeometryMetrics(self.plant, rp)
+        # 1. GNSS transit to the anchor view point, heading and gimbal as planned
+        self.set_phase(f"transit to row {rp.row}")
+        anchor = np.asarray(rp.anchor_view_m, float)
+        sh.yaw_deg = rp.yaw_deg
+        sh.gimbal_pitch_deg = rp.gimbal_pitch_deg
+        try:
+            await v.set_gimbal(rp.gimbal_pitch_deg, 0.0)
+        except VehicleError as e:
+            self.event(f"gimbal command failed: {e}", logging.WARNING)
+        cur = self.cam_vehicle_now() + self.offset_now()
+        if anchor[2] > cur[2] + 0.5:  # climb first, then cross
+            if not await self._goto(np.array([cur[0], cur[1], anchor[2]]), self.cfg.planner.transit_speed_m_s,
+                                    "climb to transit height"):
+                return False
+        if not await self._goto(anchor, self.cfg.planner.transit_speed_m_s, f"anchor view point of row {rp.row}"):
+            return False
+        # 2. anchor confirmation: bench end seen where expected for N frames, else search, else abort
+        self.pipeline.start_row(rp, init="any")  # association starts here, with the bench end in view
+        self.set_phase(f"anchor row {rp.row}")
+        self.monitor.set_vision_required(False)
+        conf = AnchorConfirmation(self.p.anchor_frames)
+        sh.results = asyncio.Queue(maxsize=1)
+        track = RowTrack(np.asarray(rp.start_m, float), np.asarray(rp.end_m, float), rp.yaw_deg, rp.gimbal_pitch_deg,
+                         rp.speed_m_s)
+        t0 = time.monotonic()
+        search = [anchor, anchor - track.axis * self.p.anchor_search_m, anchor + track.axis * self.p.anchor_search_m,
+                  anchor]
+        k = 0
+        self._limiter.max_rate_m_s = 0.5
+        while not conf.confirmed:
+            if sh.abort is not None:
+                return False
+            try:
+                r = await asyncio.wait_for(sh.results.get(), 1.0)
+                conf.update(r)
+            except asyncio.TimeoutError:
+                pass
+            el = time.monotonic() - t0
+            if el > self.p.anchor_timeout_s:
+                if k == 0:
+                    self.event(f"bench end not confirmed in {self.p.anchor_timeout_s:g} s: bounded search "
+                               f"+-{self.p.anchor_search_m:g} m along the row", logging.WARNING)
+                seg = (el - self.p.anchor_timeout_s) / self.p.anchor_search_s * (len(search) - 1)
+                k = min(int(seg) + 1, len(search) - 1)
+                sh.target_model_m = search[k]
+                if el > self.p.anchor_timeout_s + self.p.anchor_search_s:
+                    self._abort("rtl", f"row {rp.row}: bench end not confirmed after the search "
+                                       f"({conf.n_seen} frames processed)")
+                    return False
+        sh.results = None
+        self.event(f"anchor confirmed: bench end of row {rp.row} in {conf.count} frames, vision offset "
+                   f"{np.round(self.offset_now(), 2).tolist()} m")
+        # 3. vision-closed-loop row inspection
+        self.set_phase("inspect")
+        speed_cap = self.cfg.planner.max_move_per_frame_m * max(self.sh.proc_fps, 0.5)
+        speed = min(rp.speed_m_s, speed_cap)
+        if speed < rp.speed_m_s - 1e-3:
+            self.event(f"row speed {speed:.2f} m/s (planned {rp.speed_m_s:.2f}): processing at {self.sh.proc_fps:.1f} fps",
+                       logging.WARNING)
+        track = RowTrack(track.start_m, track.end_m, rp.yaw_deg, rp.gimbal_pitch_deg, speed)
+        cam_model = self.cam_vehicle_now() + self.offset_now()
+        sh.follower = RowFollower(track, self.gp, s0_m=max(0.0, min(track.progress_m(cam_model), track.length_m)))
+        self._limiter.max_rate_m_s = speed + 1.0
+        self._limiter.reset(self._limiter._last)
+        sh.inspecting = True
+        sh.save_patches = True
+        self.monitor.set_vision_required(True)
+        try:
+            timeout = self.p.row_timeout_factor * track.length_m / max(speed, 0.05) + 30.0
+            ok = await self._wait(lambda: sh.follower.done(self.cam_vehicle_now() + self.offset_now()), timeout,
+                                  f"end of row {rp.row}")
+        finally:
+            self.monitor.set_vision_required(False)
+            sh.inspecting = False
+            # keep saving patches of the last frames at the row end
+        # 4. hold at the end, stop patches
+        end_hold = np.asarray(sh.follower.track.end_m, float) if sh.follower else None
+        sh.target_model_m = end_hold
+        self._limiter.reset(self._limiter._last)
+        sh.follower = None
+        self.set_phase(f"row {rp.row} done")
+        await asyncio.sleep(1.0)
+        sh.save_patches = False
+        return ok
+
+    async def fly(self, vehicle) -> MissionResult:
+        """Fly the whole plan with a connected `inspector.mission.vehicle.Vehicle`."""
+        self.vehicle = vehicle
+        v = vehicle
+        outcome = "aborted: not started"
+        landed = False
+        self.set_phase("preflight")
+        try:
+            await v.wait_ready(self.p.ready_timeout_s)
+            L = v.latest
+            self.home_model_m = np.asarray(self.plant.frame.to_enu(L.home_lon_deg, L.home_lat_deg, L.home_abs_alt_m),
+                                           float).reshape(3)
+            self.event(f"vehicle ready: home {L.home_lat_deg:.7f}, {L.home_lon_deg:.7f}, {L.home_abs_alt_m:.1f} m "
+                       f"(plant frame {np.round(self.home_model_m, 2).tolist()})")
+            if L.battery_pct < self.sp.battery_rtl_pct + 10:
+                raise VehicleError(f"battery {L.battery_pct:.0f} % too low to start (RTL at {self.sp.battery_rtl_pct:.0f} %)")
+            async with asyncio.TaskGroup() as tg:
+                tasks = [tg.create_task(self._telemetry_loop(), name="telemetry"),
+                         tg.create_task(self._camera_loop(), name="camera"),
+                         tg.create_task(self._localizer_loop(), name="localizer"),
+                         tg.create_task(self._guidance_loop(), name="guidance"),
+                         tg.create_task(self._safety_loop(), name="safety"),
+                         tg.create_task(run_dashboard(self.box, self._stop, self.headless), name="ui")]
+                try:
+                    outcome = await self._sequence()
+                finally:
+                    self._stop_after = True
+                    await self._finish(outcome)
+                    self._stop.set()
+                del tasks
+        except* InspectorError as eg:
+            msg = "; ".join(str(e) for e in eg.exceptions)
+            outcome = f"aborted: {msg}"
+            self.event(f"mission error: {msg}", logging.ERROR)
+            await self._safe_end()
+        except* (VehicleError, OSError) as eg:
+            msg = "; ".join(str(e) for e in eg.exceptions)
+            outcome = f"aborted: {msg}"
+            self.event(f"vehicle error: {msg}", logging.ERROR)
+            await self._safe_end()
+        except* Exception as eg:  # a bug in a loop: the vehicle is brought home first, then it is reported
+            import traceback
+
+            msg = "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
+            outcome = f"aborted: internal error {msg}"
+            for e in eg.exceptions:
+                self.run.event(self.now(), "".join(traceback.format_exception(e)))
+            self.event(f"internal error: {msg}", logging.ERROR)
+            await self._safe_end()
+        except* asyncio.CancelledError:
+            outcome = "aborted: interrupted (Ctrl-C)"
+            self.event("interrupted: hold, then return", logging.WARNING)
+            await self._safe_end(interrupted=True)
+            raise
+        finally:
+            landed = (not v.latest.in_air) and (not v.latest.armed)
+        for span in self.stats.offboard_spans:
+            if not math.isfinite(span[1]):
+                span[1] = time.monotonic()
+        return MissionResult(outcome if outcome else "aborted", landed, tuple(self._rows_done), tuple(self.events),
+                             self.stats, self.now(), self.pipeline.n_frames)
+
+    async def _finish(self, outcome: str) -> None:
+        """Return and land (or land where we are), then wait for landed + disarmed."""
+        v = self.vehicle
+        for span in self.stats.offboard_spans:
+            if not math.isfinite(span[1]):
+                span[1] = time.monotonic()
+        if not v.latest.in_air:
+            return
+        action = self.sh.abort or "rtl"
+        self.set_phase("return" if action == "rtl" else "landing")
+        try:
+            if action == "land" or self.sh.gnss_lost_since is not None:
+                await v.land()
+                self.event("landing here")
+            else:
+                await v.return_to_launch()
+                self.event("returning to launch")
+        except VehicleError as e:
+            self.event(f"{action} command failed ({e}); landing", logging.ERROR)
+            try:
+                await v.land()
+            except VehicleError as e2:
+                self.event(f"land command failed too: {e2}", logging.ERROR)
+        self.set_phase("landing")
+        landed = await v.wait_landed(self.p.land_timeout_s)
+        self.event("landed and disarmed" if landed else "not landed within the timeout",
+                   logging.INFO if landed else logging.ERROR)
+
+    async def _safe_end(self, interrupted: bool = False) -> None:
+        """After an error or Ctrl-C: hold, then return (or land without GNSS); never leave it flying offboard."""
+        v = self.vehicle
+        if v is None or not v.latest.in_air:
+            return
+        try:
+            if interrupted:
+                await asyncio.wait_for(v.hold(), 5.0)
+                await asyncio.sleep(1.0)
+            if v.latest.gnss_ok:
+                await asyncio.wait_for(v.return_to_launch(), 10.0)
+                self.event("returning to launch")
+            else:
+                await asyncio.wait_for(v.land(), 10.0)
+                self.event("landing here (no GNSS)")
+            landed = await v.wait_landed(self.p.land_timeout_s)
+            self.event("landed and disarmed" if landed else "not landed within the timeout")
+        except (VehicleError, asyncio.TimeoutError) as e:
+            self.event(f"safe end failed: {e}", logging.ERROR)
+
+
+# --------------------------------------------------------------------------- one mission, end to end
+
+
+@dataclass(slots=True)
+class MissionRun:
+    """Everything `execute` needs besides the vehicle URL (built by `inspector sim` / `inspector fly`)."""
+
+    cfg: object
+    plant: object  # the model plant the app was given
+    plan: Plan
+    cam: object
+    detector: object
+    detector_name: str
+    camera: object  # FrameSource (already started)
+    run_dir: Path
+    headless: bool = True
+    truth_probe: Callable[[], np.ndarray | None] | None = None
+    record_frames: bool = True
+    faults: list = field(default_factory=list)
+    on_phase: Callable[[str], None] | None = None
+    params: ControllerParams = field(default_factory=ControllerParams)
+    controller: "MissionController | None" = None
+
+
+def prepare_run_folder(mr: MissionRun, source: str) -> tuple[object, object, object]:
+    """RunWriter, FlightFolderWriter (run_dir/flight) and PatchStore of a run, with the static files."""
+    from inspector.config import mission_to_toml
+    from inspector.mission.plan_io import write_plan, write_plan_png
+    from inspector.plant import save_plant
+    from inspector.record import FlightFolderWriter
+    from inspector.runfolder import RunWriter
+    from inspector.vision.patches import PatchParams, PatchStore
+
+    rd = Path(mr.run_dir)
+    run = RunWriter(rd)
+    sha = {}
+    entry = getattr(getattr(mr.detector, "net", None), "entry", None)
+    if entry is not None:
+        sha = {mr.detector_name: getattr(entry, "sha256", "")}
+    run.write_meta(mission_to_toml(mr.cfg), sha, {"mission": mr.cfg.name, "detector": mr.detector_name,
+                                                    "source": source})
+    save_plant(mr.plant, rd / "plant.geojson")
+    mr.cam.save(rd / "camera.json")
+    write_plan(mr.plan, rd / "plan.geojson")
+    try:
+        write_plan_png(mr.plan, mr.plant, rd / "plan.png")
+    except Exception as e:  # the plan map is a convenience
+        run.event(0.0, f"plan.png not written: {e}")
+    flight = None
+    if mr.record_frames:
+        flight = FlightFolderWriter(rd / "flight", overwrite=True)
+        flight.write_meta(mr.cfg.name, "sim" if source == "sim" else "real", float(mr.cfg.camera.processing_fps),
+                          inspected_row=mr.plan.rows[0].row if mr.plan.rows else None,
+                          notes=f"recorded by inspector {source} ({mr.detector_name})")
+        flight.write_camera(mr.cam)
+        flight.write_plant(mr.plant)
+    store = PatchStore(rd, PatchParams())
+    return run, flight, store
+
+
+async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tuple[MissionResult, dict]:
+    """Connect, fly the plan, write coverage/summary/report. Returns (result, summary)."""
+    from inspector.estimation.localizer import LocalizerParams
+    from inspector.mission.report import build_summary, write_report, write_summary
+    from inspector.mission.vehicle import connected
+
+    run, flight, store = prepare_run_folder(mr, source)
+    pipeline = FramePipeline(mr.plant, mr.cam, mr.detector, LocalizerParams.from_config(mr.cfg.localization), store,
+                             run, flight)
+    ctl = MissionController(mr.cfg, mr.plant, mr.plan, pipeline, mr.camera, run, flight, mr.params, mr.headless,
+                            mr.truth_probe, mr.on_phase)
+    mr.controller = ctl
+    result = None
+    try:
+        async with connected(url, mr.params.connect_timeout_s) as vehicle:
+            if fault_task is not None:
+                ft = asyncio.create_task(fault_task(ctl))
+            try:
+                result = await ctl.fly(vehicle)
+            finally:
+                if fault_task is not None:
+                    ft.cancel()
+                    try:
+                        await asyncio.wait_for(ft, 2.0)
+                    except (asyncio.CancelledError, asyncio.TimeoutError, Exception):
+                        pass
+    except VehicleError as e:
+        ctl.event(f"vehicle: {e}", logging.ERROR)
+        result = MissionResult(f"aborted: {e}", False, (), tuple(ctl.events), ctl.stats, ctl.now(),
+                               pipeline.n_frames)
+    finally:
+        ids = [mr.plant.ids[i] for rp in mr.plan.rows for i in mr.plant.row_modules(rp.row)]
+        cov = store.write_coverage(mr.plant, ids)
+        store.close()
+        if flight is not None:
+            flight.ensure_truth_files() if source == "sim" else None
+            flight.close()
+        done = len(store.modules_with_valid_patch & set(ids))
+        if result is None:
+            result = MissionResult("aborted: interrupted", False, tuple(ctl._rows_done), tuple(ctl.events), ctl.stats,
+                                   ctl.now(), pipeline.n_frames)
+        summary = build_summary(result, len(ids), done, mr.cfg.mission.coverage_threshold, mr.faults,
+                                mr.detector_name)
+        write_summary(mr.run_dir, summary)
+        write_report(mr.run_dir, summary, result, mr.plan, mr.plant, cov)
+        run.close()
+    return result, summary

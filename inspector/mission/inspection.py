@@ -1,0 +1,354 @@
+"""Per-row closed-loop pieces of the mission: the per-frame vision pipeline, telemetry history,
+anchor confirmation and the flight-quality metrics.
+
+Everything here is synchronous; the controller runs `FramePipeline.process` in
+`asyncio.to_thread` (one frame at a time, latest frame wins) and calls the rest from its loops.
+
+    frame + telemetry at the frame time
+      -> detector (unet | yolo | edge)            vision/
+      -> Associator.update (structure, anchors, tracking, ids of the inspected row)
+      -> Localizer.process (EPnP + filter)        estimation/
+      -> patches of the associated modules (PatchStore, best N per module)
+      -> detections.jsonl / poses.csv lines (RunWriter) and the flight folder (FlightFolderWriter)
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from inspector.camera import CameraModel, camera_rotation_from_gimbal
+from inspector.errors import ConfigError, InspectorError, WeightsError
+from inspector.estimation.localizer import Localizer, LocalizerParams, PoseEstimate, TelemetrySample
+from inspector.mission.planner import RowPlan, row_geometry
+from inspector.plant import Plant
+from inspector.types import Detections, Pose
+from inspector.vision.association import AssociationParams, Associator
+from inspector.vision.patches import PatchParams, PatchStore, module_patch
+
+
+# --------------------------------------------------------------------------- detector
+
+
+def build_detector(cfg, method: str, cam: CameraModel, plant: Plant):
+    """The detector the mission flies with, or a WeightsError telling what to do instead.
+
+    Parameters
+    ----------
+    cfg : MissionConfig ([detector] section)
+    method : "unet", "yolo" or "edge" (overrides cfg.detector.method)
+    cam : the camera model of the frames
+    plant : the model plant (module size for the edge method)
+    """
+    from inspector.vision.detector import make_detector
+
+    d = cfg.detector
+    if method == "edge":
+        mods = plant.modules
+        w = float(np.median([m.width_m for m in mods]))
+        h = float(np.median([m.height_m for m in mods]))
+        return make_detector("edge", camera=cam, max_dim_px=d.edge_max_dim_px, module_size_m=(w, h))
+    manifest = Path(d.weights_dir) / "manifest.toml" if d.weights_dir else None
+    if manifest is None:
+        from inspector.weights import default_weights_dir
+
+        manifest = default_weights_dir() / "manifest.toml"
+    try:
+        if method == "unet":
+            return make_detector("unet", manifest=manifest, threshold=d.unet_threshold)
+        if method == "yolo":
+            return make_detector("yolo", manifest=manifest)
+    except ConfigError:
+        raise
+    except InspectorError as e:
+        raise WeightsError(f"detector {method!r} cannot start: {e}. Train/install the weights "
+                           f"(inspector train, {manifest}) or fly with --detector edge") from None
+    raise ConfigError(f"detector {method!r} is not one of unet, yolo, edge")
+
+
+# --------------------------------------------------------------------------- telemetry
+
+
+class TelemetryHistory:
+    """Recent telemetry samples (monotonic t_s) with interpolation to a frame time (thread-safe)."""
+
+    def __init__(self, maxlen: int = 400) -> None:
+        self._d: deque[TelemetrySample] = deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+
+    def add(self, s: TelemetrySample) -> None:
+        with self._lock:
+            if self._d and s.t_s <= self._d[-1].t_s:
+                return
+            self._d.append(s)
+
+    def latest(self) -> TelemetrySample | None:
+        with self._lock:
+            return self._d[-1] if self._d else None
+
+    def at(self, t_s: float) -> TelemetrySample | None:
+        """Linear interpolation (angles through the wrap) at t_s; the newest sample when t_s is newer."""
+        with self._lock:
+            d = list(self._d)
+        if not d:
+            return None
+        if t_s >= d[-1].t_s:
+            return d[-1]
+        if t_s <= d[0].t_s:
+            return d[0]
+        ts = np.array([s.t_s for s in d])
+        k = int(np.searchsorted(ts, t_s))
+        a, b = d[k - 1], d[k]
+        f = (t_s - a.t_s) / max(b.t_s - a.t_s, 1e-9)
+        vals = {}
+        for name in TelemetrySample.__dataclass_fields__:
+            if name == "t_s":
+                continue
+            va, vb = getattr(a, name), getattr(b, name)
+            if name.endswith("_deg") and ("yaw" in name or "roll" in name or "pitch" in name) and not name.startswith("l"):
+                dv = (vb - va + 180.0) % 360.0 - 180.0
+                vals[name] = va + f * dv
+            else:
+                vals[name] = va + f * (vb - va)
+        return TelemetrySample(t_s=t_s, **vals)
+
+
+# --------------------------------------------------------------------------- per-frame pipeline
+
+
+@dataclass(frozen=True, slots=True)
+class FrameResult:
+    """What one processed frame produced (handed to the guidance and the dashboard)."""
+
+    frame: int
+    t_s: float
+    estimate: PoseEstimate
+    n_detections: int
+    n_associated: int
+    bench_end: bool
+    association_status: str
+    patches_written: int
+    cam_vehicle_m: np.ndarray | None  # GNSS camera position in the model frame at the frame time
+    detector_ms: float
+    total_ms: float
+    plausible: bool = False  # set by the controller: the implied vision offset is within its bound
+
+
+class FramePipeline:
+    """Detector -> association -> localizer -> patches for the row being flown.
+
+    Parameters
+    ----------
+    plant : the model plant (the app's plant.geojson)
+    cam : camera model
+    detector : object with `detect(image) -> Detections`
+    localizer_params : LocalizerParams
+    patch_store : PatchStore (None: no patches)
+    run : RunWriter for detections.jsonl / poses.csv (None: not written)
+    flight : FlightFolderWriter of the run's own flight folder (None: not written)
+    """
+
+    def __init__(self, plant: Plant, cam: CameraModel, detector, localizer_params: LocalizerParams,
+                 patch_store: PatchStore | None = None, run=None, flight=None,
+                 patch_params: PatchParams = PatchParams()) -> None:
+        self.plant, self.cam, self.detector = plant, cam, detector
+        self.localizer_params = localizer_params
+        self.patch_store, self.run, self.flight = patch_store, run, flight
+        self.patch_params = patch_params
+        self.row: int | None = None
+        self.associator: Associator | None = None
+        self.localizer: Localizer | None = None
+        self.last_association = None
+        self.n_frames = 0
+        self.inspect_ids: set[str] = set()
+        self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
+
+    def start_row(self, rp: RowPlan, init: str = "any") -> None:
+        """New associator and filter for the row (the association is per row)."""
+        self.row = rp.row
+        self.associator = Associator(self.plant, self.cam, rp.row, AssociationParams(direction=rp.direction, init=init))
+
+        def assoc(frame, t_s, dets, image, pred):
+            a = self.associator.update(frame, t_s, dets, image, pred)
+            self.last_association = a
+            return a
+
+        self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc)
+        self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
+
+    def process(self, frame, tel: TelemetrySample | None, save_patches: bool) -> FrameResult:
+        """Run the whole per-frame chain on one Frame (inspector.frames.Frame)."""
+        t0 = time.perf_counter()
+        img = frame.image
+        dets: Detections = self.detector.detect(img)
+        t1 = time.perf_counter()
+        self.last_association = None
+        if self.localizer is None:
+            raise InspectorError("FramePipeline.process before start_row")
+        est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
+        a = self.last_association
+        cam_vehicle = None
+        if tel is not None:
+            pos, _, _ = self.localizer.telemetry_to_model(tel)
+            cam_vehicle = pos
+        n_assoc = 0
+        written = 0
+        ids: list[str | None] = [None] * len(dets.modules)
+        tracks: list[int | None] = [None] * len(dets.modules)
+        gaps: list[dict] = []
+        bench_end = False
+        mods = dets.modules
+        if a is not None:
+            # detections.jsonl lists the association's filtered detections with ids
+            mods = tuple(x.detection for x in a.detections)
+            ids = [x.module_id for x in a.detections]
+            tracks = [x.track_id for x in a.detections]
+            n_assoc = sum(1 for m in ids if m)
+            gaps = [{"u_px": round(g.u_px, 2), "v_px": round(g.v_px, 2), "row": g.row, "bench_a": g.bench_a,
+                     "bench_b": g.bench_b} for g in a.anchors.gaps]
+            bench_end = bool(a.anchors.bench_end)
+            pose = est.pose
+            plausible = pose is not None and (cam_vehicle is None or
+                                              float(np.linalg.norm(pose.position_m - cam_vehicle)) <= self.max_offset_m)
+            if save_patches and self.patch_store is not None and plausible and est.status in ("pnp", "predicted"):
+                for x in a.detections:
+                    if not x.module_id or x.module_id not in self.inspect_ids:
+                        continue
+                    mi = self.plant.index(x.module_id)
+                    m = self.plant.modules[mi]
+                    corners = np.asarray(x.detection.corners_px, float) if x.detection.logical_rc is not None else None
+                    patch, q, _ = module_patch(img, self.cam, pose, self.plant.corners_m[mi], m.width_m, m.height_m,
+                                               self.patch_params, detected_center_px=x.detection.center_px,
+                                               detected_corners_px=corners)
+                    if self.patch_store.offer(x.module_id, frame.index, frame.t_s, pose, patch, q):
+                        written += 1
+        fd = Detections(tuple(mods), dets.timings_ms, dets.method)
+        if self.run is not None:
+            self.run.detections(frame.index, frame.t_s, fd, ids, tracks, gaps, bench_end,
+                                extra={"status": est.status, "association": a.status if a is not None else "none"})
+            if est.pose is not None:
+                self.run.pose(frame.index, frame.t_s, est.pose, "kalman", est.eps_r_px, est.n_points)
+            if est.pose_pnp is not None:
+                self.run.pose(frame.index, frame.t_s, est.pose_pnp, "pnp", est.eps_r_px, est.n_points)
+        if self.flight is not None:
+            self.flight.add_frame(frame.index, frame.t_s, img)
+            tr = frame.truth
+            if tr is not None:
+                self.flight.add_truth_pose(frame.index, frame.t_s, tr.pose_model)
+                self.flight.add_visible(frame.index, tr.visible_ids, tr.visible_corners_px)
+                self.flight.add_gaps(frame.index, tr.gaps)
+        self.n_frames += 1
+        t2 = time.perf_counter()
+        return FrameResult(frame.index, frame.t_s, est, len(dets.modules), n_assoc, bench_end,
+                           a.status if a is not None else "none", written, cam_vehicle,
+                           (t1 - t0) * 1e3, (t2 - t0) * 1e3)
+
+
+# --------------------------------------------------------------------------- anchor confirmation
+
+
+class AnchorConfirmation:
+    """The expected bench end seen, associated and localized in N consecutive processed frames.
+
+    A frame counts when the association reports the row's end in view (`bench_end`) and the
+    localizer accepted a PnP pose; any other frame resets the count.
+    """
+
+    def __init__(self, frames_needed: int) -> None:
+        self.frames_needed = int(frames_needed)
+        self.count = 0
+        self.n_seen = 0
+
+    def update(self, r: FrameResult) -> bool:
+        self.n_seen += 1
+        ok = r.bench_end and r.estimate.status == "pnp" and r.plausible
+        self.count = self.count + 1 if ok else 0
+        return self.confirmed
+
+    @property
+    def confirmed(self) -> bool:
+        return self.count >= self.frames_needed
+
+
+# --------------------------------------------------------------------------- flight quality
+
+
+class RowGeometryMetrics:
+    """Standoff and view-angle error of a camera position w.r.t. a row of a plant.
+
+    The standoff is the slant distance from the camera to the row's centre line (the line through
+    the mid-height points of the bench ends), as the planner defines it; the view angle is the
+    angle between the bench normal and the line of sight to the nearest centre-line point.
+    """
+
+    def __init__(self, plant: Plant, rp: RowPlan) -> None:
+        g = row_geometry(plant, rp.row)
+        self.a, self.b = g.left_m, g.right_m
+        self.n = g.normals.mean(axis=0) / np.linalg.norm(g.normals.mean(axis=0))
+        self.standoff_m = rp.standoff_m
+        self.view_deg = rp.view_angle_deg
+
+    def errors(self, cam_m: np.ndarray) -> tuple[float, float, float]:
+        """(standoff error [m], view angle error [deg], along-row fraction [-]) of a camera position."""
+        ab = self.b - self.a
+        s = float(np.clip((cam_m - self.a) @ ab / (ab @ ab), 0.0, 1.0))
+        p = self.a + s * ab
+        los = np.asarray(cam_m, float) - p
+        dist = float(np.linalg.norm(los))
+        view = math.degrees(math.acos(float(np.clip(los @ self.n / max(dist, 1e-9), -1, 1))))
+        return dist - self.standoff_m, view - self.view_deg, s
+
+
+@dataclass(slots=True)
+class FlightStats:
+    """Accumulated flight-quality samples (controller-owned, single writer)."""
+
+    setpoint_t_s: list = field(default_factory=list)  # send times during offboard (monotonic) [s]
+    offboard_spans: list = field(default_factory=list)  # (t_start, t_end) of offboard phases
+    standoff_err_m: list = field(default_factory=list)
+    view_err_deg: list = field(default_factory=list)
+    standoff_err_gnss_only_m: list = field(default_factory=list)
+    err_t_s: list = field(default_factory=list)
+    err_source: str = "truth"
+    track_true_m: list = field(default_factory=list)  # (t, x, y, z) true camera in the model frame (sim)
+    track_est_m: list = field(default_factory=list)  # (t, x, y, z) filtered camera position
+    detector_ms: list = field(default_factory=list)
+    frame_t_s: list = field(default_factory=list)
+    offset_m: list = field(default_factory=list)  # (t, ox, oy, oz)
+
+    def setpoint_rate_and_gap(self) -> tuple[float, float, float]:
+        """(mean rate [Hz], p99 gap [s], max gap [s]) of the setpoints sent while in offboard."""
+        t = np.asarray(self.setpoint_t_s, float)
+        if t.size < 3:
+            return math.nan, math.nan, math.nan
+        gaps = []
+        span = 0.0
+        for a, b in self.offboard_spans:
+            tt = t[(t >= a) & (t <= b)]
+            if tt.size >= 2:
+                gaps.append(np.diff(tt))
+                span += tt[-1] - tt[0]
+        if not gaps:
+            return math.nan, math.nan, math.nan
+        g = np.concatenate(gaps)
+        return float(g.size / span) if span > 0 else math.nan, float(np.percentile(g, 99)), float(g.max())
+
+
+def camera_position_from_telemetry(plant: Plant, tel: TelemetrySample) -> np.ndarray | None:
+    """GNSS camera position in the plant frame (the camera sits at the vehicle position)."""
+    if not np.isfinite([tel.lat_deg, tel.lon_deg, tel.alt_m]).all():
+        return None
+    return np.asarray(plant.frame.to_enu(tel.lon_deg, tel.lat_deg, tel.alt_m), float).reshape(3)
+
+
+def gimbal_rotation(tel: TelemetrySample) -> np.ndarray | None:
+    if not np.isfinite([tel.gimbal_yaw_deg, tel.gimbal_pitch_deg]).all():
+        return None
+    return camera_rotation_from_gimbal(tel.gimbal_yaw_deg, tel.gimbal_pitch_deg,
+                                       tel.gimbal_roll_deg if np.isfinite(tel.gimbal_roll_deg) else 0.0)
