@@ -23,6 +23,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for plan.geojson and plan.png (default: RUNS_DIR/plans/<mission name>)")
     parser.add_argument("--no-png", action="store_true", help="skip the PNG map")
+    parser.add_argument("--modules", type=Path, default=None, metavar="FILE",
+                        help="re-inspect only these modules (ids one per line, a GeoJSON or CSV such as a run's "
+                             "coverage.geojson or patches.csv, or a run folder): segments from the nearest bench "
+                             "gap/end and a close-up per module (inspector/mission/reinspection.py)")
+    parser.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
+                        help="with --modules: keep GeoJSON features / CSV rows with this property (repeatable), "
+                             "e.g. --where status=missing")
+    parser.add_argument("--closeup-gsd", type=float, default=None, metavar="MM_PX",
+                        help="with --modules: GSD the close-ups must reach [mm/px] (default 5)")
 
 
 def parse_time(text: str) -> datetime:
@@ -64,6 +73,12 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_mission(args.mission)
     when = parse_time(args.time) if args.time else cfg.mission.time
+    if args.modules is not None:
+        from inspector.mission.reinspection import run_plan_command
+
+        return run_plan_command(args, cfg, when)
+    if args.where or args.closeup_gsd is not None:
+        raise ConfigError("--where and --closeup-gsd need --modules FILE")
     planner = planner_from_mission(cfg)
     plan = planner.plan(when)
     console = Console()
