@@ -500,6 +500,21 @@ class PlannerSection:
 
 
 @dataclass(frozen=True, slots=True)
+class ThermalSection:
+    """[thermal]: thermography conditions and the thermal camera (mission.camera = "thermal" or "both")."""
+
+    min_irradiance_w_m2: float = opt(600.0, "thermal missions: minimum clear-sky irradiance in the module plane "
+                                            "[W/m^2] (the planner uses the larger of this and planner's)",
+                                     min=0.0, max=1500.0)
+    max_view_angle_deg: float = opt(40.0, "thermal missions: maximum view angle [deg] (emissivity falls off "
+                                          "beyond 60); the planner uses the smaller of this and planner's",
+                                    gt=0.0, lt=90.0)
+    max_gsd_mm_px: float = opt(30.0, "thermal missions: coarsest thermal ground sample distance [mm/px]; "
+                                     "caps the standoff at max_gsd_mm_px * fx_thermal", gt=0.0, max=200.0)
+    palette: Literal["white_hot", "ironbow"] = opt("white_hot", "8-bit view of the thermal frames for the detectors")
+
+
+@dataclass(frozen=True, slots=True)
 class GuidanceSection:
     """[guidance]: closed-loop setpoint generation."""
 
@@ -584,6 +599,7 @@ class MissionConfig:
     tracking: TrackingSection = opt(doc="tracking", factory=TrackingSection)
     localization: LocalizationSection = opt(doc="localization", factory=LocalizationSection)
     planner: PlannerSection = opt(doc="planner", factory=PlannerSection)
+    thermal: ThermalSection = opt(doc="thermography", factory=ThermalSection)
     guidance: GuidanceSection = opt(doc="guidance", factory=GuidanceSection)
     safety: SafetySection = opt(doc="safety", factory=SafetySection)
     sim: SimSection = opt(doc="simulator", factory=SimSection)

@@ -304,3 +304,41 @@ def map_quad_rgb_to_thermal(quad_rgb_px: np.ndarray, rgb_cam: CameraModel, pose_
     bad = ~(np.abs(denom) > 1e-12) | ~(lam > 0) | ~(depth > 0)
     out[bad] = np.nan
     return out
+
+
+# --------------------------------------------------------------------------- planning
+
+
+def thermography_params(params, thermal_section, thermal_cam: CameraModel):
+    """Planner parameters for a thermal mission: the thermography conditions tighten the plan.
+
+    - irradiance in the module plane >= max(planner, thermal) ``min_irradiance_w_m2`` (600 W/m²
+      by default: defects only show under load); the planner's day windows then give the
+      thermography time window (`Plan.valid_window` / `suggested_window`);
+    - view angle <= min(planner, thermal) ``max_view_angle_deg``;
+    - thermal GSD <= ``max_gsd_mm_px``: the standoff is capped at ``max_gsd_mm_px * fx`` and the
+      GSD target cannot be coarser than the limit.
+
+    Parameters
+    ----------
+    params : `inspector.mission.planner.PlannerParams` (any dataclass with those fields)
+    thermal_section : `inspector.config.ThermalSection` (min_irradiance_w_m2, max_view_angle_deg,
+        max_gsd_mm_px)
+    thermal_cam : the thermal camera model (its fx sets the GSD)
+    """
+    import dataclasses
+
+    cap_m = thermal_section.max_gsd_mm_px * 1e-3 * thermal_cam.fx
+    standoff_max = min(params.standoff_max_m, cap_m)
+    if standoff_max < params.standoff_min_m:
+        from inspector.errors import PlanningError
+
+        raise PlanningError(f"thermal.max_gsd_mm_px = {thermal_section.max_gsd_mm_px} caps the standoff at "
+                            f"{cap_m:.1f} m, below planner.standoff_min_m = {params.standoff_min_m}")
+    kw = {"min_irradiance_w_m2": max(params.min_irradiance_w_m2, thermal_section.min_irradiance_w_m2),
+          "max_view_angle_deg": min(params.max_view_angle_deg, thermal_section.max_view_angle_deg),
+          "standoff_max_m": standoff_max,
+          "gsd_target_mm_px": min(params.gsd_target_mm_px, thermal_section.max_gsd_mm_px)}
+    if params.standoff_m and params.standoff_m > standoff_max:
+        kw["standoff_m"] = standoff_max
+    return dataclasses.replace(params, **kw)

@@ -4,6 +4,7 @@ RGB -> thermal quad mapping."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +13,10 @@ from inspector.camera import h20t_wide_1080p, look_at, project_points
 from inspector.errors import CameraError
 from inspector.thermal import (ThermalRig, auto_span_c, celsius_from_dn, dn_from_celsius, h20t_rig,
                                h20t_thermal_640, interpolate_pose, map_module_to_thermal, map_quad_rgb_to_thermal,
-                               thermal_view)
+                               thermal_view, thermography_params)
 from inspector.types import Pose, rotation_angle_deg
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_h20t_thermal_intrinsics_reproduce_the_specified_fov():
@@ -102,3 +105,36 @@ def test_rgb_quad_maps_onto_the_thermal_projection_of_the_module():
     fwd = pose.r_world_from_cam[:, 2]
     bad = map_quad_rgb_to_thermal(quad_rgb, rgb_cam, pose, pose.position_m - 5.0 * fwd, fwd, rig, th_cam)
     assert np.isnan(bad).all()
+
+
+def test_thermography_params_tighten_the_plan():
+    from inspector.config import ThermalSection
+    from inspector.errors import PlanningError
+    from inspector.mission.planner import PlannerParams
+
+    cam = h20t_thermal_640()
+    p = thermography_params(PlannerParams(max_view_angle_deg=45.0, standoff_max_m=40.0, gsd_target_mm_px=50.0),
+                            ThermalSection(), cam)
+    assert p.min_irradiance_w_m2 == 600.0 and p.max_view_angle_deg == 40.0
+    assert abs(p.standoff_max_m - 0.030 * cam.fx) < 1e-9 and p.gsd_target_mm_px == 30.0
+    with pytest.raises(PlanningError, match="max_gsd_mm_px"):
+        thermography_params(PlannerParams(standoff_min_m=10.0), ThermalSection(max_gsd_mm_px=5.0), cam)
+
+
+def test_thermal_mission_plans_only_when_the_modules_are_under_load():
+    from datetime import datetime
+
+    from inspector.config import load_mission
+    from inspector.mission.planner import planner_from_mission
+
+    cfg = load_mission(ROOT / "missions" / "ppa1-thermal.toml")
+    planner = planner_from_mission(cfg)
+    assert planner.camera.width == 640 and planner.params.min_irradiance_w_m2 >= 600.0
+    noon = planner.plan(datetime.fromisoformat("2026-06-21T12:00:00+02:00"))
+    assert noon.ok
+    rp = noon.row_plan(1)
+    assert rp.gsd_mm_px <= 30.0 and rp.view_angle_deg <= 30.0
+    early = planner.plan(datetime.fromisoformat("2026-06-21T07:00:00+02:00"))
+    assert not early.ok and "irradiance" in early.refusal_message()
+    w = early.suggested_window
+    assert w is not None and w.start.hour >= 8 and w.end.hour <= 18

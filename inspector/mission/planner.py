@@ -1025,5 +1025,10 @@ def planner_from_mission(cfg, plant: Plant | None = None, home_m=None) -> Planne
 
     plant = load_plant(cfg.mission.plant) if plant is None else plant
     rows = list(cfg.mission.rows) or None
-    return Planner(plant, cfg.camera.camera_model(), planner_params_from_mission(cfg), rows=rows, home_m=home_m,
-                   mission=cfg.name)
+    cam, params = cfg.camera.camera_model(), planner_params_from_mission(cfg)
+    if getattr(cfg.mission, "camera", "rgb") != "rgb":  # thermal / both: thermography conditions (docs/thermal.md)
+        from inspector.thermal import h20t_thermal_640, thermography_params
+
+        cam = h20t_thermal_640()
+        params = thermography_params(params, cfg.thermal, cam)
+    return Planner(plant, cam, params, rows=rows, home_m=home_m, mission=cfg.name)
