@@ -80,7 +80,10 @@ class EdgeParams:
         great circle perpendicular to the long one [deg]
     support_near_px, support_min : an edge of G(V,E) needs `support_min` of its samples within
         `support_near_px` of an edge pixel
-    aspect_range : accepted module height / width in the working image [-]
+    aspect_range : accepted module height / width in the working image when module_size_m is
+        None [-]
+    aspect_tolerance : with module_size_m, the accepted height / width is the module's own
+        ratio divided or multiplied by at most this (perspective foreshortening) [-]
     side_range_px : accepted module side lengths [px]
     neighbour_ratio_max : a module's width (height) may differ from the median of its line
         (column) by at most this factor [-]
@@ -119,11 +122,12 @@ class EdgeParams:
     min_vertex_separation_px: float = 3.0
     extent_margin_px: float = 8.0
     cluster_distance_px: float = 6.0
-    vp_tol_deg: float = 1.0
+    vp_tol_deg: float = 2.5
     perp_tol_deg: float = 3.0
     support_near_px: float = 3.0
     support_min: float = 0.6
     aspect_range: tuple[float, float] = (0.2, 5.0)
+    aspect_tolerance: float = 1.6
     side_range_px: tuple[float, float] = (6.0, 400.0)
     neighbour_ratio_max: float = 1.45
     mask_axis_dist: float = 2.0
@@ -569,6 +573,45 @@ class EdgeDetector:
             self._rect[key] = make_rectification(self.camera, width, height, self.params.max_dim_px)
         return self._rect[key]
 
+    def _cells(self, l_sorted, s_sorted, s_ext, s_w, dist):
+        """Graph, its 4-cycles and the size/aspect filters -> (graph, cells, quads, scores, vids)."""
+        p = self.params
+        graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min,
+                                    short_extents=s_ext if p.extent_margin_px >= 0 else None,
+                                    extent_margin_px=p.extent_margin_px, short_weights=s_w,
+                                    min_separation_px=p.min_vertex_separation_px)
+        cycles = eg.simple_4_cycles(graph.adjacency())
+        support = {(int(a), int(b)): float(s) for (a, b), s in zip(graph.edges, graph.edge_support)}
+        if p.module_size_m is not None:
+            a0 = p.module_size_m[1] / p.module_size_m[0]
+            aspect = (a0 / p.aspect_tolerance, a0 * p.aspect_tolerance)
+        else:
+            aspect = p.aspect_range
+        cells, quads, scores, vids = [], [], [], []
+        for cyc in cycles:
+            vl = graph.vertex_lines[list(cyc)]
+            li, sj = np.unique(vl[:, 0]), np.unique(vl[:, 1])
+            if len(li) != 2 or len(sj) != 2:
+                continue
+            lookup = {(int(a), int(b)): v for v, (a, b) in zip(cyc, vl)}
+            order = [lookup[(li[0], sj[0])], lookup[(li[0], sj[1])], lookup[(li[1], sj[1])], lookup[(li[1], sj[0])]]
+            q = graph.vertices_px[order]
+            w_px, h_px = _quad_size(q)
+            if not (p.side_range_px[0] <= min(w_px, h_px) and max(w_px, h_px) <= p.side_range_px[1]):
+                continue
+            if not aspect[0] <= h_px / w_px <= aspect[1]:
+                continue
+            ring = order + order[:1]
+            s = np.mean([support[(min(a, b), max(a, b))] for a, b in zip(ring[:-1], ring[1:])])
+            cells.append((int(li[0]), int(sj[0]), int(li[1]), int(sj[1])))
+            quads.append(q)
+            scores.append(float(s))
+            vids.append(order)
+        keep = _neighbour_size_filter(cells, quads, p.neighbour_ratio_max)
+        sel = [i for i, k in enumerate(keep) if k]
+        return (graph, [cells[i] for i in sel], [quads[i] for i in sel], [scores[i] for i in sel],
+                [vids[i] for i in sel])
+
     def detect(self, image_bgr: np.ndarray) -> Detections:
         """Image BGR (H, W, 3) uint8 -> Detections (corners in distorted input pixels)."""
         return self.analyze(image_bgr).detections
@@ -643,14 +686,9 @@ class EdgeDetector:
             tol = np.radians(p.vp_tol_deg)
             nl = eg.great_circle_normals(l_cl, k)
             ns = eg.great_circle_normals(s_cl, k)
-            vp_long, in_l = eg.robust_vanishing_direction(nl, l_w, tol)
-            vp_short, in_s = eg.robust_vanishing_direction(ns, s_w, tol, orthogonal_to=vp_long)
-            if in_s.sum() >= 2:  # perpendicularity check on the unconstrained estimate
-                free = eg.vanishing_direction(ns[in_s], s_w[in_s])
-                perp_err = abs(90.0 - eg.angle_between_directions_deg(free, vp_long))
-                debug["perp_error_deg"] = perp_err
-                if perp_err > p.perp_tol_deg and in_s.sum() >= 3:
-                    in_s[:] = False
+            vp_long, vp_short, in_l, in_s, perp_err = eg.orthogonal_vanishing_directions(
+                nl, l_w, ns, s_w, tol, np.radians(p.perp_tol_deg))
+            debug["perp_error_deg"] = float(np.degrees(perp_err))
             l_cl, s_cl, s_ext, s_w = l_cl[in_l], s_cl[in_s], s_ext[in_s], s_w[in_s]
         else:
             l_cl, s_cl, s_ext, s_w = l_cl[:0], s_cl[:0], s_ext[:0], s_w[:0]
@@ -666,37 +704,15 @@ class EdgeDetector:
         dist = np.where(near > 0, np.float32(0.0), np.float32(np.inf))  # 0 = an edge within support_near_px
         if len(s_sorted):
             s_ext = eg.support_extents(s_sorted, s_ext, near > 0, p.short_max_gap_px + 2.0)
-        graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min,
-                                    short_extents=s_ext if p.extent_margin_px >= 0 else None,
-                                    extent_margin_px=p.extent_margin_px, short_weights=s_w,
-                                    min_separation_px=p.min_vertex_separation_px)
-        cycles = eg.simple_4_cycles(graph.adjacency())
-        support = {(int(a), int(b)): float(s) for (a, b), s in zip(graph.edges, graph.edge_support)}
-        cells, quads, scores, vids = [], [], [], []
-        for cyc in cycles:
-            vl = graph.vertex_lines[list(cyc)]
-            li, sj = np.unique(vl[:, 0]), np.unique(vl[:, 1])
-            if len(li) != 2 or len(sj) != 2:
-                continue
-            lookup = {(int(a), int(b)): v for v, (a, b) in zip(cyc, vl)}
-            order = [lookup[(li[0], sj[0])], lookup[(li[0], sj[1])], lookup[(li[1], sj[1])], lookup[(li[1], sj[0])]]
-            q = graph.vertices_px[order]
-            w_px, h_px = _quad_size(q)
-            if not (p.side_range_px[0] <= min(w_px, h_px) and max(w_px, h_px) <= p.side_range_px[1]):
-                continue
-            if not p.aspect_range[0] <= h_px / w_px <= p.aspect_range[1]:
-                continue
-            ring = order + order[:1]
-            s = np.mean([support[(min(a, b), max(a, b))] for a, b in zip(ring[:-1], ring[1:])])
-            cells.append((int(li[0]), int(sj[0]), int(li[1]), int(sj[1])))
-            quads.append(q)
-            scores.append(float(s))
-            vids.append(order)
-        keep = _neighbour_size_filter(cells, quads, p.neighbour_ratio_max)
-        cells = [c for c, kk in zip(cells, keep) if kk]
-        quads = [q for q, kk in zip(quads, keep) if kk]
-        scores = [s for s, kk in zip(scores, keep) if kk]
-        vids = [v for v, kk in zip(vids, keep) if kk]
+        graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist)
+        # lines that bound no accepted cell (cell-grid lines, busbars, other structures) split
+        # real modules into narrow cells: drop them and rebuild the graph once
+        used_l = {c[0] for c in cells} | {c[2] for c in cells}
+        used_s = {c[1] for c in cells} | {c[3] for c in cells}
+        if cells and (len(used_l) < len(l_sorted) or len(used_s) < len(s_sorted)):
+            kl, ks = sorted(used_l), sorted(used_s)
+            l_sorted, s_sorted, s_ext, s_w = l_sorted[kl], s_sorted[ks], s_ext[ks], s_w[ks]
+            graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist)
         rc, comp = eg.logical_coordinates(cells)
         if p.module_size_m is not None and quads:
             quads = module_corners_from_cells(cells, quads, p.module_size_m, p.frame_width_m, p.module_gap_m)

@@ -173,6 +173,25 @@ def segment_gaps(extents: np.ndarray) -> np.ndarray:
     return np.maximum(0.0, np.maximum(lo[:, None], lo[None]) - np.minimum(hi[:, None], hi[None]))
 
 
+def hausdorff_segment_distance(lines: np.ndarray, extents: np.ndarray) -> np.ndarray:
+    """Eq. B.1 with the segments' own end points as border points [px].
+
+    ``H(L, K) = max(d(l0, K), d(l1, K), d(k0, L), d(k1, L))`` where l0, l1 (k0, k1) are the end
+    points of segment L (K). Used for the short family, whose lines only exist across a bench:
+    measured at the image border, a 1 deg difference between two 40 px fragments of one column
+    edge would count as 8 px.
+    """
+    l = normalize_lines(lines)
+    e = np.asarray(extents, float).reshape(-1, 2, 2)
+    h0 = np.column_stack([e[:, 0], np.ones(len(l))])
+    h1 = np.column_stack([e[:, 1], np.ones(len(l))])
+    d0 = np.abs(h0 @ l.T)
+    d1 = np.abs(h1 @ l.T)
+    d = np.maximum(np.maximum(d0, d1), np.maximum(d0.T, d1.T))
+    np.fill_diagonal(d, 0.0)
+    return d
+
+
 def _split_by_gaps(labels: np.ndarray, extents: np.ndarray, max_gap_px: float) -> np.ndarray:
     """Split each cluster into chains of segments whose gaps along the line are <= max_gap_px."""
     out = np.empty_like(labels)
@@ -204,8 +223,9 @@ def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: in
     than the threshold) stops merging when the inter-cluster distance reaches
     ``max_distance_px``. Each cluster is represented by the weighted vector mean of its
     members' line vectors (signs aligned first). With ``extents`` (segments of the short
-    family), segments further apart along their direction than ``max_gap_px`` are never
-    merged: nearly collinear column edges of two different rows stay separate lines.
+    family) the distance uses the segment end points (:func:`hausdorff_segment_distance`) and
+    segments further apart along their direction than ``max_gap_px`` are never merged: nearly
+    collinear column edges of two different rows stay separate lines.
 
     Returns
     -------
@@ -222,7 +242,7 @@ def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: in
         return np.zeros((0, 3)), np.zeros(0), np.zeros(0, int)
     if len(l) == 1:
         return l.copy(), w.copy(), np.zeros(1, int)
-    d = hausdorff_line_distance(l, width, height)
+    d = hausdorff_line_distance(l, width, height) if extents is None else hausdorff_segment_distance(l, extents)
     z = linkage(squareform(d, checks=False), method="complete")
     labels = fcluster(z, t=max_distance_px, criterion="distance") - 1
     if extents is not None:
@@ -314,6 +334,79 @@ def robust_vanishing_direction(normals: np.ndarray, weights: np.ndarray, tol_rad
         v = vanishing_direction(n[inl], w[inl], orthogonal_to) if inl.sum() >= (1 if orthogonal_to is not None else 2) else best
         inl = np.abs(n @ v) < s
     return v, inl
+
+
+def _rot(delta: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = float(np.linalg.norm(delta))
+    if th < 1e-15:
+        return np.eye(3)
+    k = delta / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def orthogonal_vanishing_directions(n_long: np.ndarray, w_long: np.ndarray, n_short: np.ndarray,
+                                    w_short: np.ndarray, tol_rad: float, perp_tol_rad: float,
+                                    iterations: int = 4):
+    """Vanishing directions of two line families that are perpendicular in 3D.
+
+    1. Each family's direction is found on its own (:func:`robust_vanishing_direction`).
+    2. Perpendicularity check: if the two free directions are further than ``perp_tol_rad``
+       from perpendicular, the short family has no perpendicular support (all rejected).
+    3. Joint refinement: ``v_long = R e1``, ``v_short = R e2`` with one rotation R, Gauss-Newton
+       on the weighted residuals ``n_i . v`` of the inliers of both families. Near-parallel
+       image lines (vanishing point far outside the image) fix their direction poorly; the
+       joint fit lets the better-conditioned family carry the other.
+
+    Returns
+    -------
+    v_long, v_short : (3,) unit, exactly perpendicular (v_short NaN if rejected)
+    in_long, in_short : (N,), (M,) bool inliers
+    perp_error_rad : deviation of the free estimates from perpendicularity
+    """
+    s = np.sin(tol_rad)
+    vl, in_l = robust_vanishing_direction(n_long, w_long, tol_rad)
+    if len(n_short) == 0:
+        return vl, np.full(3, np.nan), in_l, np.zeros(0, bool), np.nan
+    if len(n_short) >= 2:
+        vs_free, in_s = robust_vanishing_direction(n_short, w_short, tol_rad)
+        perp_err = abs(np.pi / 2 - np.arccos(np.clip(abs(float(vl @ vs_free)), 0.0, 1.0)))
+    else:
+        vs_free, in_s, perp_err = None, np.ones(1, bool), 0.0
+    if perp_err > perp_tol_rad:
+        # maybe the free short estimate is ill-conditioned: try the constrained one
+        vs_c, in_c = robust_vanishing_direction(n_short, w_short, tol_rad, orthogonal_to=vl)
+        if (w_short[in_c].sum() < 0.5 * w_short[in_s].sum()) or in_c.sum() < 2:
+            return vl, np.full(3, np.nan), in_l, np.zeros(len(n_short), bool), perp_err
+        vs_free, in_s = vs_c, in_c
+    if vs_free is None:
+        vs_free, in_s = robust_vanishing_direction(n_short, w_short, tol_rad, orthogonal_to=vl)
+    # initial rotation from the orthogonalised pair (split the correction evenly)
+    e1 = vl / np.linalg.norm(vl)
+    e2 = vs_free - (vs_free @ e1) * e1
+    e2 /= np.linalg.norm(e2)
+    r = np.column_stack([e1, e2, np.cross(e1, e2)])
+    for _ in range(iterations):
+        a, b = r[:, 0], r[:, 1]
+        in_l = np.abs(n_long @ a) < s
+        in_s = np.abs(n_short @ b) < s
+        if in_l.sum() + in_s.sum() < 3:
+            break
+        nl, ns = n_long[in_l], n_short[in_s]
+        res = np.concatenate([nl @ a, ns @ b])
+        jac = np.vstack([np.cross(a, nl), np.cross(b, ns)])  # d(n.v)/d delta = (v x n) . delta
+        w = np.concatenate([w_long[in_l], w_short[in_s]])
+        jw = jac * w[:, None]
+        h = jw.T @ jac + 1e-9 * np.eye(3)
+        delta = -np.linalg.solve(h, jw.T @ res)
+        r = _rot(delta) @ r
+    a, b = r[:, 0], r[:, 1]
+    in_l = np.abs(n_long @ a) < s
+    in_s = np.abs(n_short @ b) < s
+    a = a if a[2] >= 0 else -a
+    b = b if b[2] >= 0 else -b
+    return a, b, in_l, in_s, perp_err
 
 
 def angle_between_directions_deg(u: np.ndarray, v: np.ndarray) -> float:
