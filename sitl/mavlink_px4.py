@@ -157,7 +157,8 @@ class Px4Link:
         for msgid, interval in self.intervals_s.items():
             if interval <= 0 or now < self._next_s.get(msgid, 0.0):
                 continue
-            self._next_s[msgid] = max(self._next_s.get(msgid, 0.0) + interval, now - interval)
+            nxt = self._next_s.get(msgid, 0.0) + interval
+            self._next_s[msgid] = nxt if nxt > now else now + interval   # no bursts after a stall
             self.send(msgid)
 
     def _base_mode(self) -> int:

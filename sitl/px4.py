@@ -61,8 +61,9 @@ class Px4Sitl:
         ok, why = px4_available()
         if not ok:
             raise SimulatorError(why)
-        if not 0 <= instance <= 50:
-            raise SimulatorError(f"PX4 instance {instance}: must be 0..50")
+        if not 0 <= instance <= 9:
+            # PX4's rcS sends the onboard link to 14540+N only for N <= 9 (14549 above)
+            raise SimulatorError(f"PX4 instance {instance}: must be 0..9")
         self.dir = px4_sitl_dir()
         self.workdir = Path(workdir)
         self.instance = instance

@@ -97,8 +97,10 @@ def stop_embedded(b: Backend) -> None:
 
 
 def _pick_px4_instance() -> int:
-    """An instance N whose PX4 ports are all free (PX4 binds 18570+N, 14580+N, ...)."""
-    cands = list(range(3, 40))
+    """An instance N whose PX4 ports are all free (PX4 binds 18570+N, 14580+N, ...).
+
+    Only 0..9: PX4's rcS sends the onboard link to 14540+N for N <= 9 and to 14549 above."""
+    cands = list(range(1, 10))
     random.shuffle(cands)
     for n in cands:
         ports = (14540 + n, 18570 + n, 14580 + n, 14280 + n, 13030 + n, 19450 + n)

@@ -327,3 +327,37 @@ def test_gnss_loss_and_jump_as_px4_shows_them(flight_backend):
         assert 4.0 < jump < 6.0, jump
         assert (await link.tel.health()).is_global_position_ok
     fly(flight_backend, body, 110)
+
+
+@pytest.mark.timeout(150)
+def test_mission_vehicle_adapter_flies_an_offboard_leg_and_lands(flight_backend):
+    """inspector.mission.vehicle (the app's MAVSDK edge) against the same backends."""
+    from inspector.mission.vehicle import NedSetpoint, connected
+
+    b = flight_backend
+
+    async def main():
+        async with connected(b.url, timeout_s=20) as v:
+            await v.wait_ready(30)
+            assert v.latest.gnss_ok and v.latest.home_ok and abs(v.latest.home_lat_deg - 49.1951) < 1e-4
+            await v.arm()
+            await v.takeoff(4.0, timeout_s=b.wall(25) + 5)
+            n0 = e0 = 0.0
+            await v.start_offboard(NedSetpoint(n0, e0, -4.0, 0.0))
+            target = NedSetpoint(n0 + 3.0, e0 - 2.0, -4.0, 30.0)
+            await v.set_position_velocity_ned(target)
+            deadline = time.monotonic() + b.wall(25) + 3
+            local = None
+            while time.monotonic() < deadline:
+                pv = await v.tel.position_velocity_ned()
+                local = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+                if math.dist(local, (target.north_m, target.east_m, target.down_m)) < 0.3:
+                    break
+                await asyncio.sleep(0.2)
+            assert math.dist(local, (target.north_m, target.east_m, target.down_m)) < 0.3, local
+            assert abs(((v.latest.yaw_deg - 30.0) + 180) % 360 - 180) < 3.0
+            assert v.latest.flight_mode == "OFFBOARD" and v.latest.armed and v.latest.in_air
+            await v.land()
+            assert await v.wait_landed(b.wall(40) + 5)
+            assert v.latest.streams.get("position", 0) > 50
+    asyncio.run(asyncio.wait_for(main(), 140))
