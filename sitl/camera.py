@@ -110,6 +110,7 @@ class MavlinkStateSource:
         self._pos = None  # (lat, lon, alt, vel_enu, t)
         self._yaw_deg = math.nan
         self._gimbal = None  # (roll, pitch, yaw, yaw is earth-frame)
+        self.fixed_pitch_deg = -90.0  # camera pitch when the vehicle reports no gimbal (fixed mount)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, name="camera-mavlink", daemon=True)
         self._t.start()
@@ -158,7 +159,7 @@ class MavlinkStateSource:
             return None
         lat, lon, alt, v, t = pos
         if g is None:
-            roll, pitch, yaw = 0.0, -90.0, vyaw  # a gimbal that reports nothing points down
+            roll, pitch, yaw = 0.0, self.fixed_pitch_deg, vyaw  # no gimbal reported: fixed mount
         else:
             roll, pitch, gyaw, earth = g
             yaw = gyaw if earth else vyaw + gyaw  # relative (follow) yaw is added to the heading
