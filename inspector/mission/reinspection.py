@@ -763,13 +763,13 @@ class ReinspectionPlanner:
 
 def reinspection_planner_from_mission(cfg, reinspection: ReinspectionParams = ReinspectionParams(),
                                       plant: Plant | None = None, home_m=None) -> ReinspectionPlanner:
-    """A ReinspectionPlanner for a loaded mission (plant from cfg.mission.plant unless given)."""
-    from inspector.mission.planner import planner_params_from_mission
-    from inspector.plant import load_plant
+    """A ReinspectionPlanner for a loaded mission: the camera, row-pass rules and plant of
+    `planner_from_mission` (plant from cfg.mission.plant unless given)."""
+    from inspector.mission.planner import planner_from_mission
 
-    plant = load_plant(cfg.mission.plant) if plant is None else plant
-    return ReinspectionPlanner(plant, cfg.camera.camera_model(), planner_params_from_mission(cfg), reinspection,
-                               home_m=home_m, mission=cfg.name)
+    base = planner_from_mission(cfg, plant=plant, home_m=home_m)
+    return ReinspectionPlanner(base.plant, base.camera, base.params, reinspection, home_m=home_m,
+                               mission=base.mission)
 
 
 # --------------------------------------------------------------------------- plan.geojson
