@@ -254,22 +254,29 @@ class FramePipeline:
 
 
 class AnchorConfirmation:
-    """The expected bench end seen, associated and localized in N consecutive processed frames.
+    """The expected bench end seen, associated and localized in N of the last W processed frames.
 
-    A frame counts when the association reports the row's end in view (`bench_end`) and the
-    localizer accepted a PnP pose; any other frame resets the count.
+    A frame counts when the association reports the row's end in view (`bench_end`), the
+    localizer accepted a PnP pose and the pose agrees with GNSS within the offset bound
+    (`plausible`). A sliding window (W = 2 N by default) tolerates the odd frame where the
+    detector misses the end column.
     """
 
-    def __init__(self, frames_needed: int) -> None:
+    def __init__(self, frames_needed: int, window: int | None = None) -> None:
         self.frames_needed = int(frames_needed)
-        self.count = 0
+        self.window = int(window or 2 * frames_needed)
+        self._recent: list[bool] = []
         self.n_seen = 0
 
     def update(self, r: FrameResult) -> bool:
         self.n_seen += 1
-        ok = r.bench_end and r.estimate.status == "pnp" and r.plausible
-        self.count = self.count + 1 if ok else 0
+        ok = bool(r.bench_end and r.estimate.status == "pnp" and r.plausible)
+        self._recent = (self._recent + [ok])[-self.window:]
         return self.confirmed
+
+    @property
+    def count(self) -> int:
+        return sum(self._recent)
 
     @property
     def confirmed(self) -> bool:
