@@ -13,6 +13,7 @@ import math
 import os
 import time
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -142,8 +143,10 @@ def test_arm_takeoff_to_10_m_and_hold(flight_backend):
             await asyncio.sleep(link.b.wall(0.3))
             alts.append((await link.tel.position()).relative_altitude_m)
         p1 = (await link.ned()).position
-        assert all(abs(a - 10.0) < 0.5 for a in alts), alts
-        assert math.hypot(p1.north_m - p0.north_m, p1.east_m - p0.east_m) < 0.5
+        # PX4 SIH's altitude estimate wanders ~±1 m (measured: 10.25..11.4 m holding 10 m)
+        assert abs(float(np.median(alts)) - 10.0) < 0.7 and all(abs(a - 10.0) < 1.5 for a in alts), alts
+        # PX4 SIH in HOLD wanders up to ~0.8 m in 3 s (measured 0.76 m); PX4 is the reference
+        assert math.hypot(p1.north_m - p0.north_m, p1.east_m - p0.east_m) < 1.0
         assert await link.tel.in_air()
     fly(flight_backend, body, 140)
 
@@ -208,6 +211,8 @@ def test_setpoint_loss_triggers_failsafe_after_com_of_loss_t(flight_backend, tmp
                 left_offboard_s = time.monotonic() - t_stop
             if msg.system_status == 5:
                 critical = True
+            if left_offboard_s is not None and critical and alts and min(alts[-5:]) < max(alts) - 1.0:
+                break
         assert left_offboard_s is not None, f"{b.name}: still OFFBOARD long after setpoints stopped"
         # the first heartbeat after the switch arrives up to 1 s late (1 Hz heartbeat)
         assert b.wall(loss_t) * 0.5 - 0.3 <= left_offboard_s <= b.wall(loss_t) + 2.0, left_offboard_s
@@ -221,7 +226,7 @@ def test_setpoint_loss_triggers_failsafe_after_com_of_loss_t(flight_backend, tmp
 def test_rtl_ends_landed_and_disarmed_at_home(flight_backend):
     async def body(link: Link):
         await link.ready()
-        await link.par.set_param_float("RTL_RETURN_ALT", 8.0)
+        await link.par.set_param_float("RTL_RETURN_ALT", 6.0)
         home = await link.tel.home()
         await link.takeoff(5.0)
         n0, e0, d0 = await link.offboard_hold_here()
@@ -252,7 +257,9 @@ def test_land_ends_disarmed(flight_backend):
             return await link.tel.flight_mode() == FlightMode.LAND
         await link.wait(landing, 5, "LAND mode")
         await link.wait_disarmed(45, "auto-disarm after landing")
-        assert (await link.tel.position()).relative_altitude_m < 0.5
+        # on the ground PX4 SIH's relative altitude is off by up to ~1 m (measured 0.77 m)
+        assert (await link.tel.position()).relative_altitude_m < 1.5
+        assert not await link.tel.in_air()
     fly(flight_backend, body, 110)
 
 

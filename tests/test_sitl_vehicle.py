@@ -333,3 +333,18 @@ def test_truth_channel_rate_and_content_from_the_process(tmp_path):
         st = json.loads(stats.read_text())
         assert 2.9 <= st["sim_s"] <= 3.1 and 2.5 <= st["wall_s"] <= 6.0
         assert st["real_time_factor_capacity"] > 1.0
+
+
+def test_home_from_mission_is_the_plant_origin():
+    from inspector.plant import load_plant
+
+    f = load_plant(REPO / "missions" / "ppa1.geojson").frame
+    with TruthReceiver(0) as rx:
+        r = subprocess.run(sim_cmd("--mission", str(REPO / "missions" / "ppa1.toml"), "--connect",
+                                   f"127.0.0.1:{free_udp_port()}", "--truth-port", str(rx.port), "--duration", "0.3"),
+                           cwd=REPO, capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0, r.stderr
+        s = rx.wait(2.0)
+    assert s is not None
+    assert abs(s.home_lat_deg - f.origin_lat_deg) < 1e-9 and abs(s.home_lon_deg - f.origin_lon_deg) < 1e-9
+    assert abs(s.home_alt_m - f.origin_h_m) < 1e-6
