@@ -171,6 +171,8 @@ class Autopilot:
         self.geofence_breached = False
         self.events: list[str] = []              # STATUSTEXT to send (drained by the link)
         self.last_cmd_t_s = 0.0
+        self.last_gcs_heartbeat_s = -math.inf
+        self._dl_lost = False
 
     # -- parameters ---------------------------------------------------------------------
     def _limits(self) -> ControlLimits:
@@ -426,6 +428,17 @@ class Autopilot:
             self.failsafe = True
             self.events.append("Failsafe activated: no global position, descending")
             self.land()
+        # data link loss (NAV_DLL_ACT: 0 off, 1 hold, 2 RTL, 3 land, 6 disarm) after COM_DL_LOSS_T
+        dll = int(p["NAV_DLL_ACT"])
+        if dll and math.isfinite(self.last_gcs_heartbeat_s) and self.in_air:
+            lost = self.t_s - self.last_gcs_heartbeat_s > p["COM_DL_LOSS_T"]
+            if lost and not self._dl_lost:
+                self._dl_lost = True
+                self.failsafe = True
+                self.events.append("Failsafe activated: no connection to ground station")
+                {1: self._enter_hold, 2: self.rtl, 3: self.land}.get(dll, lambda: self.disarm(force=True))()
+            elif not lost:
+                self._dl_lost = False
         gf = p["GF_MAX_HOR_DIST"]
         if gf > 0 and self.in_air:
             d = float(np.linalg.norm(self.est_position_m()[:2] - self.home_ned_m[:2]))

@@ -325,6 +325,7 @@ class Px4Link:
         if t == "HEARTBEAT":
             if msg.type == mav.MAV_TYPE_GCS or msg.get_srcComponent() == mav.MAV_COMP_ID_MISSIONPLANNER:
                 self.last_gcs_heartbeat_s = ap.t_s
+                ap.last_gcs_heartbeat_s = ap.t_s
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg)
         elif t == "SET_POSITION_TARGET_LOCAL_NED" and self._for_us(msg):

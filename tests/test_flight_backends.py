@@ -368,3 +368,27 @@ def test_mission_vehicle_adapter_flies_an_offboard_leg_and_lands(flight_backend)
             assert await v.wait_landed(b.wall(40) + 5)
             assert v.latest.streams.get("position", 0) > 50
     asyncio.run(asyncio.wait_for(main(), 140))
+
+
+@pytest.mark.timeout(60)
+def test_link_loss_fault_silences_mavlink_then_it_returns(embedded_sim):
+    """Embedded only (PX4 has no such switch): `link_loss:3` on the control channel stops all
+    MAVLink for 3 s (simulated); MAVSDK's telemetry stalls and then resumes."""
+    b = embedded_sim
+
+    async def body(link: Link):
+        await link.ready()
+        stamps = []
+
+        async def watch():
+            async for _ in link.tel.subscribe_position():
+                stamps.append(time.monotonic())
+        task = asyncio.create_task(watch())
+        await asyncio.sleep(1.0)
+        assert b.send_fault("link_loss:3").startswith("ok")
+        await asyncio.sleep(b.wall(3.0) + 1.5)
+        task.cancel()
+        gaps = np.diff(stamps)
+        assert abs(gaps.max() - b.wall(3.0)) < 0.4, gaps.max()
+        assert stamps[-1] > time.monotonic() - 0.5          # flowing again
+    fly(b, body, 50)

@@ -348,3 +348,14 @@ def test_home_from_mission_is_the_plant_origin():
     assert s is not None
     assert abs(s.home_lat_deg - f.origin_lat_deg) < 1e-9 and abs(s.home_lon_deg - f.origin_lon_deg) < 1e-9
     assert abs(s.home_alt_m - f.origin_h_m) < 1e-6
+
+
+def test_data_link_loss_failsafe_after_com_dl_loss_t():
+    ap = flying_autopilot()
+    ap.set_param("NAV_DLL_ACT", 2)
+    ap.set_param("COM_DL_LOSS_T", 3)
+    ap.last_gcs_heartbeat_s = ap.t_s
+    ap_run(ap, 2.9)
+    assert ap.mode == MODE_HOLD
+    ap_run(ap, 0.2)
+    assert ap.mode == (4, 5) and ap.failsafe
