@@ -554,7 +554,8 @@ class MissionController:
         if not await self._goto(anchor, self.cfg.planner.transit_speed_m_s, f"anchor view point of row {rp.row}"):
             return False
         # 2. anchor confirmation: bench end seen where expected for N frames, else search, else abort
-        self.pipeline.start_row(rp, init="any")  # association starts here, with the bench end in view
+        init = "end" if rp.anchor_type == "bench_end" else "any"
+        self.pipeline.start_row(rp, init=init)  # association starts here, with the bench end in view
         self.set_phase(f"anchor row {rp.row}")
         self.monitor.set_vision_required(False)
         conf = AnchorConfirmation(self.p.anchor_frames)
@@ -580,7 +581,10 @@ class MissionController:
                     self.event(f"bench end not confirmed in {self.p.anchor_timeout_s:g} s: bounded search "
                                f"+-{self.p.anchor_search_m:g} m along the row", logging.WARNING)
                 seg = (el - self.p.anchor_timeout_s) / self.p.anchor_search_s * (len(search) - 1)
-                k = min(int(seg) + 1, len(search) - 1)
+                k_new = min(int(seg) + 1, len(search) - 1)
+                if k_new != k:  # a new search point: let the association initialise afresh there
+                    self.pipeline.start_row(rp, init=init)
+                k = k_new
                 sh.target_model_m = search[k]
                 if el > self.p.anchor_timeout_s + self.p.anchor_search_s:
                     self._abort("rtl", f"row {rp.row}: bench end not confirmed after the search "

@@ -231,7 +231,8 @@ class FramePipeline:
         fd = Detections(tuple(mods), dets.timings_ms, dets.method)
         if self.run is not None:
             self.run.detections(frame.index, frame.t_s, fd, ids, tracks, gaps, bench_end,
-                                extra={"status": est.status, "association": a.status if a is not None else "none"})
+                                extra={"status": est.status, "reason": est.reason,
+                                       "association": a.status if a is not None else "none"})
             if est.pose is not None:
                 self.run.pose(frame.index, frame.t_s, est.pose, "kalman", est.eps_r_px, est.n_points)
             if est.pose_pnp is not None:
