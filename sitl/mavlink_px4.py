@@ -409,7 +409,7 @@ class Px4Link:
                 ned = self.ned_from_geodetic(lat, lon, alt if not math.isnan(alt) else 0.0)
                 north, east = ned[0], ned[1]
                 ned_alt = math.nan if math.isnan(alt) else float(ap.home_ned_m[2] - ned[2])
-            yaw = math.radians(p[3]) if not math.isnan(p[3]) else math.nan
+            yaw = p[3]     # PX4 takes DO_REPOSITION param4 in radians (and MAVSDK sends radians)
             self._ack(msg, ap.reposition(north, east, ned_alt, yaw))
         elif cmd == mav.MAV_CMD_DO_SET_MODE:
             base = _int(p[0])

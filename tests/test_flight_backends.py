@@ -392,3 +392,25 @@ def test_link_loss_fault_silences_mavlink_then_it_returns(embedded_sim):
         assert abs(gaps.max() - b.wall(3.0)) < 0.4, gaps.max()
         assert stamps[-1] > time.monotonic() - 0.5          # flowing again
     fly(b, body, 50)
+
+
+@pytest.mark.timeout(150)
+def test_goto_location_reposition(flight_backend):
+    """action.goto_location (DO_REPOSITION): PX4 flies there in HOLD and stays."""
+    async def body(link: Link):
+        await link.ready()
+        home = await link.tel.home()
+        await link.takeoff(4.0)
+        lat = home.latitude_deg + 6.0 / 111_320.0           # 6 m north
+        await link.act.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + 6.0, 90.0)
+
+        async def there():
+            p = await link.tel.position()
+            dn = (p.latitude_deg - lat) * 111_320.0
+            de = (p.longitude_deg - home.longitude_deg) * 111_320.0 * math.cos(math.radians(p.latitude_deg))
+            return math.hypot(dn, de) < 0.8 and abs(p.relative_altitude_m - 6.0) < 1.0
+        await link.wait(there, 30, "at the goto location", interval_s=0.25)
+        assert await link.tel.flight_mode() == FlightMode.HOLD
+        yaw = (await link.tel.attitude_euler()).yaw_deg
+        assert abs(((yaw - 90.0) + 180) % 360 - 180) < 5.0, yaw
+    fly(flight_backend, body, 140)
