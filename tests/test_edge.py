@@ -370,3 +370,144 @@ def test_input_and_parameter_errors():
     with pytest.raises(DetectorInputError, match="mask_fn"):
         bad_mask.detect(np.zeros((216, 384, 3), np.uint8))
     assert det.name == "edge"
+
+
+# --------------------------------------------------------------------------- drawn scenes
+@pytest.mark.parametrize("style", ["dark", "light"])
+def test_drawn_scene_detection_and_corner_accuracy(style):
+    """cv2-drawn modules (bright frames, dark or light cells) seen from 23 m along the normal."""
+    cam = h20t_wide_1080p()
+    plant = ppa_plant()
+    kw = {} if style == "dark" else dict(cell_gray=(150, 120, 100), frame_gray=(215, 215, 220), ground_gray=120)
+    img, ids, tpx = synthetic_scene(plant, cam, front_view(plant, 23.0, along_m=3.0), seed=1, **kw)
+    det = EdgeDetector(cam)
+    det.analyze(img)  # let the adaptive blur settle
+    res = det.analyze(img)
+    iou, err = match_truth(res.detections, tpx)
+    ok = iou >= 0.5
+    assert len(tpx) >= 50
+    assert ok.mean() >= 0.95
+    assert np.median(err[ok]) <= 1.5 and np.percentile(err[ok], 90) <= 2.5
+    # every detection is a true module (no false positives on the textured ground)
+    assert len(res.detections.modules) <= ok.sum() + 1
+
+
+# --------------------------------------------------------------------------- rendered scenes
+def _rendered_case(name: str):
+    from sitl.render import Renderer
+    from sitl.world import Appearance, Lighting, World
+
+    from tests.scenes import flight_poses
+
+    cases = {
+        "ppa1": (LayoutSpec(benches_cols=((26, 26, 25),) * 3, lines_per_bench=2, row_pitch_m=9.0), 12.0, (0.992, 1.956)),
+        "ppa2": (LayoutSpec(benches_cols=((24, 24, 24),) * 3, lines_per_bench=2, row_pitch_m=9.0,
+                            type_pattern=("light", "dark")), 23.0, (0.992, 1.956)),
+        "ppb": (LayoutSpec(benches_cols=((35, 35),) * 3, lines_per_bench=5, orientation="landscape",
+                           row_pitch_m=12.0, type_pattern=("dark",)), 14.0, (1.956, 0.992)),
+    }
+    spec, standoff, size = cases[name]
+    plant = generate_layout(spec, name, (14.0, 50.0, 300.0))
+    world = World.random(plant, 7, appearance=Appearance(ground_kind="grass", ground_seed=3),
+                         lighting=Lighting.from_sun_angles(170.0, 50.0))
+    cam = h20t_wide_1080p()
+    poses = flight_poses(plant, 1, 5.0, 6.0, 6, standoff_m=standoff, wobble_deg=2.0)
+    return plant, Renderer(world, cam, seed=11), cam, poses, size
+
+
+def _score(det, ren, poses, frames, row=None):
+    tot, ok, errs, n_det = 0, 0, [], 0
+    for i in frames:
+        img, tr = ren.render_with_truth(poses[i], t_s=0.3 * i)
+        res = det.analyze(img)
+        n_det += len(res.detections.modules)
+        sel = [k for k, m in enumerate(tr.visible_ids) if row is None or m.startswith(f"{row}-")]
+        iou, err = match_truth(res.detections, tr.visible_corners_px[sel])
+        tot += len(sel)
+        ok += int((iou >= 0.5).sum())
+        errs.extend(err[iou >= 0.5].tolist())
+    return ok / max(tot, 1), np.asarray(errs), tot, n_det
+
+
+# Measured on these views (python -m pytest tests/test_edge.py; see docs/edge_method.md):
+# ppb-like 97 %, ppa2-like 77 %, ppa1-like 82 % success (target of issue 4: 98 %); the median of
+# the per-module worst corner error is ~0.5 px (ppb, ppa2) and ~4 px (ppa1, 12 m). The bounds
+# below are regression guards at the measured level, not the target.
+@pytest.mark.parametrize("name,min_success,max_median_err", [("ppb", 0.93, 1.0), ("ppa2", 0.70, 1.0),
+                                                             ("ppa1", 0.70, 5.0)])
+def test_rendered_views_success_and_corner_error(name, min_success, max_median_err):
+    plant, ren, cam, poses, size = _rendered_case(name)
+    det = EdgeDetector(cam, module_size_m=size)
+    success, errs, tot, _ = _score(det, ren, poses, (0, 2, 4))
+    assert tot >= 40
+    assert success >= min_success
+    assert np.median(errs) <= max_median_err
+
+
+def test_rendered_logical_coordinates_follow_the_plant_grid():
+    plant, ren, cam, poses, size = _rendered_case("ppb")
+    det = EdgeDetector(cam, module_size_m=size)
+    img, tr = ren.render_with_truth(poses[2], t_s=0.6)
+    res = det.analyze(img)
+    from inspector.plant import parse_module_id
+
+    pairs = []  # (component, logical line, logical col, true row, true line, true col, bench)
+    for d, comp in zip(res.detections.modules, res.module_component):
+        best, bid = 0.0, None
+        for mid, t in zip(tr.visible_ids, tr.visible_corners_px):
+            iou = quad_iou(d.corners_px, t)
+            if iou > best:
+                best, bid = iou, mid
+        if best >= 0.5:
+            r, b, ln, c = parse_module_id(bid)
+            pairs.append((int(comp), d.logical_rc[0], d.logical_rc[1], r, ln, c, b))
+    assert len(pairs) >= 30
+    by_comp: dict = {}
+    for p in pairs:
+        by_comp.setdefault(p[0], []).append(p)
+    checked = 0
+    for comp, ps in by_comp.items():
+        if len(ps) < 2 or len({(p[3], p[6]) for p in ps}) != 1:
+            continue  # a component spans one bench of one row
+        a = np.array(ps)
+        # logical line = true line + const, logical col = true col + const (image left = col 0)
+        assert len(set(a[:, 1] - a[:, 4])) == 1
+        assert len(set(a[:, 2] - a[:, 5])) == 1
+        checked += len(ps)
+    assert checked >= 25
+    # vertices: module (r, c) has TL at logical vertex (r, c)
+    for n, d in enumerate(res.detections.modules):
+        tl = res.module_vertices[n, 0]
+        assert tuple(res.vertex_rc[tl]) == d.logical_rc
+
+
+def test_presegmentation_mask_drops_the_neighbouring_rows():
+    """With a row-area mask (the renderer's truth at 400x225 stands in for the pre-seg U-Net),
+    only the inspected (largest, nearest) row is detected."""
+    plant, ren, cam, poses, size = _rendered_case("ppb")
+    truth_masks = {}
+
+    def mask_fn(img):
+        return truth_masks["current"]
+
+    det = EdgeDetector(cam, module_size_m=size, mask_fn=mask_fn)
+    rows_seen, tot, ok = set(), 0, 0
+    for i in (1, 3):
+        img, tr = ren.render_with_truth(poses[i], t_s=0.3 * i, masks=True)
+        truth_masks["current"] = cv2.resize(tr.row_mask, (400, 225), interpolation=cv2.INTER_NEAREST)
+        res = det.analyze(img)
+        assert "preseg" in res.detections.timings_ms
+        for d in res.detections.modules:
+            best, bid = 0.0, None
+            for mid, t in zip(tr.visible_ids, tr.visible_corners_px):
+                iou = quad_iou(d.corners_px, t)
+                if iou > best:
+                    best, bid = iou, mid
+            if bid is not None and best >= 0.5:
+                rows_seen.add(int(bid.split("-")[0]))
+        sel = [k for k, m in enumerate(tr.visible_ids) if m.startswith("1-")]
+        iou, _ = match_truth(res.detections, tr.visible_corners_px[sel])
+        tot += len(sel)
+        ok += int((iou >= 0.5).sum())
+    assert rows_seen == {1}
+    assert ok / tot >= 0.9

@@ -56,6 +56,8 @@ class EdgeParams:
     stretch_percentiles : contrast stretch input range [%]
     canny_low, canny_high : Canny hysteresis thresholds on the L2 Sobel (3x3) gradient of the
         stretched image [intensity/px x 8]
+    canny_high_rel : if set, the thresholds grow with the frame's gradients (see
+        :func:`canny_with_gradients`): the fixed ones are then the minimum
     row_angle_deg, row_angle_tol_deg : prior image direction of the rows and how far the
         dominant long direction may be from it [deg]
     long_band_deg : edge pixels whose gradient is within this of the dominant long-edge
@@ -108,6 +110,7 @@ class EdgeParams:
     stretch_percentiles: tuple[float, float] = (2.0, 98.0)
     canny_low: float = 120.0
     canny_high: float = 300.0
+    canny_high_rel: float | None = None
     row_angle_deg: float = 0.0
     row_angle_tol_deg: float = 40.0
     long_band_deg: float = 25.0
@@ -315,10 +318,22 @@ class AdaptiveBlur:
 
 
 # --------------------------------------------------------------------------- 3. edges, lines
-def canny_with_gradients(gray: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Canny edges (L2 gradient) and the Sobel derivatives it used (int16)."""
+def canny_with_gradients(gray: np.ndarray, low: float, high: float, high_rel: float | None = None,
+                         percentile: float = 99.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Canny edges (L2 gradient) and the Sobel derivatives it used (int16).
+
+    With ``high_rel``, the thresholds adapt to the frame: ``high = max(high, high_rel *
+    P(|grad|))`` with P the given percentile of the gradient magnitude (the module frames are
+    the strongest edges of a PV scene) and ``low = high * low / high`` (same hysteresis ratio).
+    """
     dx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3)
     dy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3)
+    if high_rel is not None:
+        sx = dx[::3, ::3].astype(np.float32)
+        sy = dy[::3, ::3].astype(np.float32)
+        level = float(np.percentile(np.hypot(sx, sy), percentile)) * high_rel
+        if level > high:
+            low, high = low * level / high, level
     edges = cv2.Canny(dx, dy, low, high, L2gradient=True)
     return edges, dx, dy
 
@@ -641,7 +656,7 @@ class EdgeDetector:
         blurred = self.blur.apply(stretch_contrast(gray, p.stretch_percentiles))
         clock.lap("blur")
 
-        edges, dx, dy = canny_with_gradients(blurred, p.canny_low, p.canny_high)
+        edges, dx, dy = canny_with_gradients(blurred, p.canny_low, p.canny_high, p.canny_high_rel)
         if work_mask is not None:
             edges = cv2.bitwise_and(edges, work_mask)
         clock.lap("canny")
