@@ -56,6 +56,7 @@ class SimConfig:
     duration_s: float = math.inf
     params: tuple[tuple[str, float], ...] = ()
     stats_file: str | None = None
+    gnss_dropout_per_s: float = 0.0
 
 
 def parse_home(text: str) -> tuple[float, float, float]:
@@ -104,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--turbulence", type=float, default=0.0, help="turbulence sigma [m/s]")
     p.add_argument("--gnss-noise", type=float, default=0.3, help="GNSS white noise [m]")
     p.add_argument("--gnss-bias", type=float, default=0.8, help="GNSS bias random walk sigma [m]")
+    p.add_argument("--gnss-dropout-rate", type=float, default=0.0,
+                   help="spontaneous GNSS dropouts per second (each 0.5-2 s)")
     p.add_argument("--duration", type=float, default=math.inf, help="stop after this simulated time [s]")
     p.add_argument("--stats-file", help="write run statistics (JSON) here on exit")
     return p
@@ -127,6 +130,10 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         raise SimulatorError(f"--connect {args.connect!r}: bad port")
     if not 1 <= args.sysid <= 255:
         raise SimulatorError(f"--sysid {args.sysid}: must be 1..255")
+    for name in ("turbulence", "gnss_noise", "gnss_bias", "gnss_dropout_rate"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise SimulatorError(f"--{name.replace('_', '-')} {v}: must be a finite number >= 0")
     try:
         wn, we = (float(x) for x in args.wind.split(","))
     except ValueError:
@@ -146,7 +153,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     return SimConfig(home[0], home[1], home[2], args.connect, args.sysid, args.speed, args.rate_hz,
                      ports, args.control_port, tuple(parse_fault(f) for f in args.fault), args.seed,
                      (wn, we), args.turbulence, args.gnss_noise, args.gnss_bias, args.duration,
-                     tuple(params), args.stats_file)
+                     tuple(params), args.stats_file, args.gnss_dropout_rate)
 
 
 class Simulator:
@@ -156,7 +163,8 @@ class Simulator:
         from sitl.mavlink_px4 import Px4Link
         self.cfg = cfg
         wind = WindModel((cfg.wind_ned_m_s[0], cfg.wind_ned_m_s[1], 0.0), cfg.turbulence_m_s, seed=cfg.seed + 7)
-        gnss = GnssModel(noise_m=cfg.gnss_noise_m, bias_sigma_m=cfg.gnss_bias_m, seed=cfg.seed + 1)
+        gnss = GnssModel(noise_m=cfg.gnss_noise_m, bias_sigma_m=cfg.gnss_bias_m,
+                         dropout_per_s=cfg.gnss_dropout_per_s, seed=cfg.seed + 1)
         self.ap = Autopilot(gnss=gnss, wind=wind, seed=cfg.seed)
         for name, val in cfg.params:
             self.ap.set_param(name, val)

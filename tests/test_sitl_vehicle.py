@@ -359,3 +359,14 @@ def test_data_link_loss_failsafe_after_com_dl_loss_t():
     assert ap.mode == MODE_HOLD
     ap_run(ap, 0.2)
     assert ap.mode == (4, 5) and ap.failsafe
+
+
+def test_gnss_spontaneous_dropouts():
+    g = GnssModel(dropout_per_s=0.1, seed=11)
+    valid = []
+    for i in range(20000):                       # 200 s at 100 Hz
+        g.step(i * DT, DT)
+        valid.append(g.available(i * DT))
+    lost = 1.0 - np.mean(valid)
+    assert 0.03 < lost < 0.3                     # ~0.1/s x ~1.25 s each
+    assert GnssModel(seed=11).available(0.0)
