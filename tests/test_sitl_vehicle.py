@@ -370,3 +370,32 @@ def test_gnss_spontaneous_dropouts():
     lost = 1.0 - np.mean(valid)
     assert 0.03 < lost < 0.3                     # ~0.1/s x ~1.25 s each
     assert GnssModel(seed=11).available(0.0)
+
+
+def test_truth_attitude_matches_the_core_camera_conventions():
+    """q_enu_from_body equals inspector.camera.body_rotation_enu(yaw, pitch, roll) of the
+    reported Euler angles, and the gimbal yaw is absolute (vehicle yaw + relative yaw)."""
+    from inspector.camera import body_rotation_enu
+    from inspector.types import matrix_from_quat_wxyz
+    from sitl.vehicle import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(49.1951, 16.6068, 250.0, connect=f"127.0.0.1:{free_udp_port()}", truth_ports=()))
+    try:
+        ap = sim.ap
+        ap.set_param("MIS_TAKEOFF_ALT", 5.0)
+        ap.arm()
+        ap.takeoff()
+        ap_run(ap, 8.0)
+        ap.reposition(30.0, 20.0, 5.0, math.radians(40.0))
+        ap.gimbal.command(-30.0, 25.0, False, ap.yaw_deg())
+        ap_run(ap, 1.5)                           # accelerating and yawing: tilted
+        s = sim.truth_state()
+        assert abs(s.pitch_deg) > 3.0
+        r = matrix_from_quat_wxyz(s.q_enu_from_body_wxyz)
+        r_ref = body_rotation_enu(s.yaw_deg, s.pitch_deg, s.roll_deg)
+        assert np.abs(r - r_ref).max() < 1e-9
+        assert abs(((s.gimbal_yaw_deg - s.yaw_deg - ap.gimbal.yaw_rel_deg) + 180) % 360 - 180) < 1e-9
+        st = ap.true_state.position_m
+        assert np.allclose(s.enu_m, [st[1], st[0], -st[2]])
+    finally:
+        sim.close()
