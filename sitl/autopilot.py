@@ -425,6 +425,7 @@ class Autopilot:
             if self.mode == MODE_OFFBOARD:
                 self.land()
         if not self.global_ok and self.in_air and self.mode in (MODE_HOLD, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF):
+            # once per loss: the mode changes to LAND below
             self.failsafe = True
             self.events.append("Failsafe activated: no global position, descending")
             self.land()
@@ -457,7 +458,8 @@ class Autopilot:
         if self.battery_remaining < p["BAT_CRIT_THR"] and int(p["COM_LOW_BAT_ACT"]) in (1, 3) \
                 and self.mode not in (MODE_RTL, MODE_LAND) and self.in_air:
             self.events.append("Failsafe activated: battery critical, returning")
-            self.rtl()
+            if self.rtl() != 0:
+                self.land()
 
     def step(self, dt_s: float) -> None:
         """Advance the autopilot and the physics by dt_s [s]."""
