@@ -14,6 +14,10 @@ Decisions this module makes where the paper is silent
   on noise-free data (measured: 16-18 m error on one 26x2 bench seen from 13 m). When the
   world points are (near-)coplanar we therefore also solve with IPPE (OpenCV's planar PnP)
   and keep whichever of the two has the smaller eps_r; `PnPResult.method` says which.
+* Near-planar point sets (two benches on slightly different terrain) defeat both EPnP and
+  IPPE, so SQPnP (globally optimal for any point configuration) is always solved as well and
+  the candidate with the smallest eps_r wins. EPnP remains the first candidate (the paper's
+  choice); with exact data all candidates agree to 1e-6 m.
 * Degenerate inputs are refused with a reason instead of returning garbage: fewer than
   4 points, collinear world points (all centres of ONE line of modules are collinear: use
   corners, or two or more lines), non-finite values, points behind the camera.
@@ -231,6 +235,13 @@ def _estimate(img: np.ndarray, world: np.ndarray, cam: CameraModel, refine, min_
         sol = _solve("SOLVEPNP_IPPE", world, img, cam)
         if sol is not None:
             candidates.append(("ippe", *sol))
+    # Nearly-but-not-exactly coplanar points (two benches on slightly different terrain) break
+    # both: EPnP is ill-conditioned and IPPE assumes an exact plane (measured on PPA2 replicas:
+    # 100-200 px eps_r where SQPnP gives 2.8 px on the same points). SQPnP is globally optimal
+    # for any configuration and costs ~0.1 ms, so it is always a candidate.
+    sol = _solve("SOLVEPNP_SQPNP", world, img, cam)
+    if sol is not None:
+        candidates.append(("sqpnp", *sol))
     if not candidates:
         return _fail(n, "solver failed")
     best = None
@@ -251,7 +262,9 @@ def _estimate(img: np.ndarray, world: np.ndarray, cam: CameraModel, refine, min_
         eps = float(np.sqrt(np.mean(res**2)))
         if not np.isfinite(eps):
             continue
-        if best is None or eps < best[1]:
+        # Candidates are in order of preference (EPnP first, the paper's solver): a later one
+        # replaces the current best only when clearly better, not on a numerical tie.
+        if best is None or eps < best[1] - max(1e-3, 0.05 * best[1]):
             best = (pose, eps, res, method)
     if best is None:
         return _fail(n, "solver produced no finite pose")
