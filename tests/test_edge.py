@@ -511,3 +511,17 @@ def test_presegmentation_mask_drops_the_neighbouring_rows():
         ok += int((iou >= 0.5).sum())
     assert rows_seen == {1}
     assert ok / tot >= 0.9
+
+
+def test_raster_refinement_matches_the_point_refinement():
+    img = np.zeros((450, 800), np.uint8)
+    for dv in (-2, 2):
+        cv2.line(img, (0, 200 + dv), (799, 208 + dv), 255, 1)
+    start = eg.line_through(np.array([0.0, 198.5]), np.array([799.0, 207.0]))
+    v, u = np.nonzero(img)
+    a, _ = eg.refine_lines(start[None], np.column_stack([u, v]), 5.0)
+    b, n = eg.refine_lines_raster(start[None], img, 5.0)
+    assert n[0] > 1500
+    assert eg.hausdorff_line_distance(np.vstack([a, b]), 800, 450)[0, 1] < 0.05
+    truth = eg.line_through(np.array([0.0, 200.0]), np.array([799.0, 208.0]))
+    assert eg.hausdorff_line_distance(np.vstack([b, truth[None]]), 800, 450)[0, 1] < 0.6

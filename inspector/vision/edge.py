@@ -121,6 +121,7 @@ class EdgeParams:
     short_weight_min: int = 25
     max_lines_per_family: int = 250
     refine_band_px: float = 5.0
+    refine_iterations: int = 2
     segment_gap_px: float = 60.0
     min_vertex_separation_px: float = 3.0
     extent_margin_px: float = 8.0
@@ -686,10 +687,8 @@ class EdgeDetector:
         s_ext = _cluster_extents(s_cl, s_seg, s_lab)
         clock.lap("cluster")
         # refit the cluster lines to their edge pixels, then merge lines that met
-        lv, lu = np.nonzero(long_map)
-        sv, su = np.nonzero(short_map)
-        l_cl, _ = eg.refine_lines(l_cl, np.column_stack([lu, lv]), p.refine_band_px)
-        s_cl, _ = eg.refine_lines(s_cl, np.column_stack([su, sv]), p.refine_band_px, s_ext)
+        l_cl, _ = eg.refine_lines_raster(l_cl, long_map, p.refine_band_px, iterations=p.refine_iterations)
+        s_cl, _ = eg.refine_lines_raster(s_cl, short_map, p.refine_band_px, s_ext, iterations=p.refine_iterations)
         l_cl, l_w, _ = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
         s_cl, s_w, s_ext = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px, s_ext, p.segment_gap_px)
         clock.lap("refine")

@@ -104,20 +104,77 @@ def refine_lines(lines: np.ndarray, pts_px: np.ndarray, band_px: float,
     l = normalize_lines(lines).copy()
     pts = np.asarray(pts_px, float).reshape(-1, 2)
     count = np.zeros(len(l), int)
-    if len(pts) == 0:
+    if len(pts) == 0 or len(l) == 0:
         return l, count
+    # candidate pixels of every line at once: within 2 bands of the line (and on its segment)
+    d_all = np.abs(pts @ l[:, :2].T + l[:, 2])  # (M, N)
+    near = d_all < 2.0 * band_px
+    if extents is not None:
+        e = np.asarray(extents, float).reshape(-1, 2, 2)
+        dvec = e[:, 1] - e[:, 0]
+        n2 = np.maximum((dvec * dvec).sum(axis=1), 1e-12)
+        t = ((pts[:, None, :] - e[None, :, 0]) * dvec[None]).sum(axis=2) / n2  # (M, N)
+        m = band_px / np.sqrt(n2)
+        near &= (t >= -m) & (t <= 1 + m)
     for i in range(len(l)):
-        cand = pts
-        if extents is not None:
-            p0, p1 = extents[i]
-            d = p1 - p0
-            n2 = float(d @ d)
-            if n2 > 0:
-                t = (pts - p0) @ d / n2
-                m = band_px / np.sqrt(n2)
-                cand = pts[(t >= -m) & (t <= 1 + m)]
+        cand = pts[near[:, i]]
         for _ in range(iterations):
             sel = cand[np.abs(cand @ l[i, :2] + l[i, 2]) < band_px]
+            if len(sel) < 5:
+                break
+            c = sel.mean(axis=0)
+            _, _, vt = np.linalg.svd(sel - c, full_matrices=False)
+            nrm = vt[1]
+            if nrm @ l[i, :2] < 0:
+                nrm = -nrm
+            l[i] = [nrm[0], nrm[1], -float(nrm @ c)]
+            count[i] = len(sel)
+    return l, count
+
+
+def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
+                        extents: np.ndarray | None = None, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_lines` on an edge image: the pixels are gathered by walking along each line.
+
+    At every 1 px step along the line (its image crossing, or its segment extended by band_px)
+    the edge pixels at perpendicular offsets -band..band are collected; the line is refitted
+    (TLS) to them. Cost grows with the line length, not with the number of edge pixels.
+    """
+    l = normalize_lines(lines).copy()
+    h, w = edge_map.shape
+    count = np.zeros(len(l), int)
+    offs = np.arange(-np.ceil(band_px), np.ceil(band_px) + 1)
+    for i in range(len(l)):
+        for _ in range(iterations):
+            if extents is not None:
+                p0, p1 = np.asarray(extents[i], float)
+                d = p1 - p0
+                ln = float(np.linalg.norm(d))
+                if ln < 1e-9:
+                    break
+                d /= ln
+                n_ = l[i, :2]
+                # project the segment ends onto the current line, extend by band_px
+                p0 = p0 - (p0 @ n_ + l[i, 2]) * n_ - band_px * d
+                p1 = p1 - (p1 @ n_ + l[i, 2]) * n_ + band_px * d
+            else:
+                a, b, ok = border_points(l[i:i + 1], w, h)
+                if not ok[0]:
+                    break
+                p0, p1 = a[0], b[0]
+            seg = p1 - p0
+            n_s = int(np.ceil(np.linalg.norm(seg))) + 1
+            t = np.linspace(0.0, 1.0, n_s)
+            base = p0[None] + t[:, None] * seg[None]
+            q = base[:, None, :] + offs[None, :, None] * l[i, None, None, :2]
+            u = np.rint(q[..., 0]).astype(np.int64).ravel()
+            v = np.rint(q[..., 1]).astype(np.int64).ravel()
+            inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            u, v = u[inside], v[inside]
+            hit = edge_map[v, u] > 0
+            key = np.unique(v[hit] * w + u[hit])
+            sel = np.column_stack([key % w, key // w]).astype(float)
+            sel = sel[np.abs(sel @ l[i, :2] + l[i, 2]) < band_px]
             if len(sel) < 5:
                 break
             c = sel.mean(axis=0)
