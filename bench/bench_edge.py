@@ -6,7 +6,9 @@
   rendered ppa1 frame, without and with pre-segmentation (the trained 400x225 pre-segmentation
   U-Net when weights/manifest.toml has it, else an *oracle* mask callable: the renderer's
   row-area truth resized to 400x225, reported as such). Target (issue 4): <= 30 ms median
-  without pre-segmentation. The machine is shared: load average and CPU count are reported.
+  without pre-segmentation. The machine is shared: load average and CPU count are reported,
+  and next to the wall-clock stages the process CPU time per call (all threads) is given,
+  which is less sensitive to other processes on a loaded machine.
 - ``edge_quality``: detection success (IoU >= 0.5 with a module of truth/visible.csv),
   false positives per frame and corner error [px] of the matched modules on rendered ppa1,
   ppa2, ppb and held-out replicas (``sitl.dataset.make_flight``, first ``--frames`` frames with
@@ -202,10 +204,14 @@ def edge_latency_1080p(repeat: int = 60) -> dict:
         for _ in range(5):
             det.detect(img)
         stages: dict[str, list[float]] = {}
+        cpu = []
         for _ in range(repeat):
-            for k, v in det.detect(img).timings_ms.items():
+            c0 = time.process_time()
+            t = det.detect(img).timings_ms
+            cpu.append((time.process_time() - c0) * 1e3)
+            for k, v in t.items():
                 stages.setdefault(k, []).append(v)
-        out[name] = {"stages": {k: _stats(v) for k, v in stages.items()},
+        out[name] = {"stages": {k: _stats(v) for k, v in stages.items()}, "process_cpu": _stats(cpu),
                      "detections": len(det.detect(img).modules)}
     out["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
     out["target_median_ms"] = TARGET_MEDIAN_MS

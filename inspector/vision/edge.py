@@ -339,38 +339,38 @@ def canny_with_gradients(gray: np.ndarray, low: float, high: float, high_rel: fl
     return edges, dx, dy
 
 
-def dominant_normal_angle(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray, prior_rad: float,
-                          tol_rad: float) -> float:
+def edge_directions(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray):
+    """Edge pixel coordinates and their gradient direction in [0, pi) and magnitude."""
+    v, u = np.nonzero(edges)
+    gx = dx[v, u].astype(np.float32)
+    gy = dy[v, u].astype(np.float32)
+    return v, u, np.mod(np.arctan2(gy, gx), np.pi), np.hypot(gx, gy)
+
+
+def dominant_normal_angle(ang: np.ndarray, mag: np.ndarray, prior_rad: float, tol_rad: float) -> float:
     """Gradient direction (in [0, pi)) of the strongest edge family near the prior [rad].
 
     ``prior_rad`` is the prior image direction of the rows; their edge normals are at
-    prior + pi/2. The magnitude-weighted histogram of gradient directions at edge pixels
+    prior + pi/2. The magnitude-weighted histogram of gradient directions ``ang`` at edge pixels
     (1 deg bins, smoothed) is searched within ``tol_rad`` of that normal.
     """
-    v, u = np.nonzero(edges)
-    if len(v) == 0:
-        return (prior_rad + np.pi / 2) % np.pi
-    gx = dx[v, u].astype(np.float32)
-    gy = dy[v, u].astype(np.float32)
-    ang = np.mod(np.arctan2(gy, gx), np.pi)
-    mag = np.hypot(gx, gy)
+    normal = (prior_rad + np.pi / 2) % np.pi
+    if len(ang) == 0:
+        return normal
     hist, _ = np.histogram(ang, bins=180, range=(0.0, np.pi), weights=mag)
     hist = np.convolve(np.concatenate([hist[-3:], hist, hist[:3]]), np.ones(5) / 5, mode="same")[3:-3]
     centers = (np.arange(180) + 0.5) * np.pi / 180
-    normal = (prior_rad + np.pi / 2) % np.pi
     diff = np.abs((centers - normal + np.pi / 2) % np.pi - np.pi / 2)
     hist[diff > tol_rad] = -1.0
     return float(centers[int(np.argmax(hist))])
 
 
-def split_edges(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray, normal_rad: float,
+def split_edges(shape: tuple[int, int], v: np.ndarray, u: np.ndarray, ang: np.ndarray, normal_rad: float,
                 band_rad: float) -> tuple[np.ndarray, np.ndarray]:
-    """Edge map -> (long, short) maps by the gradient direction's distance to normal_rad."""
-    v, u = np.nonzero(edges)
-    ang = np.arctan2(dy[v, u].astype(np.float32), dx[v, u].astype(np.float32))
+    """Edge pixels -> (long, short) maps by the gradient direction's distance to normal_rad."""
     is_long = np.abs(np.mod(ang - normal_rad + np.pi / 2, np.pi) - np.pi / 2) < band_rad
-    long_map = np.zeros_like(edges)
-    short_map = np.zeros_like(edges)
+    long_map = np.zeros(shape, np.uint8)
+    short_map = np.zeros(shape, np.uint8)
     long_map[v[is_long], u[is_long]] = 255
     short_map[v[~is_long], u[~is_long]] = 255
     return long_map, short_map
@@ -662,9 +662,10 @@ class EdgeDetector:
             edges = cv2.bitwise_and(edges, work_mask)
         clock.lap("canny")
 
-        normal = dominant_normal_angle(edges, dx, dy, np.radians(p.row_angle_deg), np.radians(p.row_angle_tol_deg))
+        ev, eu, ang, mag = edge_directions(edges, dx, dy)
+        normal = dominant_normal_angle(ang, mag, np.radians(p.row_angle_deg), np.radians(p.row_angle_tol_deg))
         band = np.radians(p.long_band_deg)
-        long_map, short_map = split_edges(edges, dx, dy, normal, band)
+        long_map, short_map = split_edges(edges.shape, ev, eu, ang, normal, band)
         if p.ridge_kernel_px > 1:
             long_map, short_map = frame_ridge_filter(blurred, long_map, short_map, normal, p.ridge_kernel_px,
                                                      p.ridge_rel, p.ridge_reach_px)
@@ -686,13 +687,6 @@ class EdgeDetector:
                                             p.segment_gap_px)
         s_ext = _cluster_extents(s_cl, s_seg, s_lab)
         clock.lap("cluster")
-        # refit the cluster lines to their edge pixels, then merge lines that met
-        l_cl, _ = eg.refine_lines_raster(l_cl, long_map, p.refine_band_px, iterations=p.refine_iterations)
-        s_cl, _ = eg.refine_lines_raster(s_cl, short_map, p.refine_band_px, s_ext, iterations=p.refine_iterations)
-        l_cl, l_w, _ = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
-        s_cl, s_w, s_ext = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px, s_ext, p.segment_gap_px)
-        clock.lap("refine")
-
         k = rect.cam_work.k
         vp_long = vp_short = np.full(3, np.nan)
         debug: dict = {"n_hough": (len(l_lines), len(s_lines)), "n_clusters": (len(l_cl), len(s_cl))}
@@ -706,11 +700,17 @@ class EdgeDetector:
             l_cl, s_cl, s_ext, s_w = l_cl[in_l], s_cl[in_s], s_ext[in_s], s_w[in_s]
         else:
             l_cl, s_cl, s_ext, s_w = l_cl[:0], s_cl[:0], s_ext[:0], s_w[:0]
+        clock.lap("sphere")
+        # refit the surviving lines to their edge pixels, then merge lines that met
+        l_cl, _ = eg.refine_lines_raster(l_cl, long_map, p.refine_band_px, iterations=p.refine_iterations)
+        s_cl, _ = eg.refine_lines_raster(s_cl, short_map, p.refine_band_px, s_ext, iterations=p.refine_iterations)
+        l_cl, l_w, _ = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
+        s_cl, s_w, s_ext = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px, s_ext, p.segment_gap_px)
         centre = np.array([(ww - 1) / 2.0, (wh - 1) / 2.0])
         l_sorted, _ = _sort_lines(l_cl, centre, 1)
         s_sorted, s_order = _sort_lines(s_cl, centre, 0)
         s_ext, s_w = s_ext[s_order], s_w[s_order]
-        clock.lap("sphere")
+        clock.lap("refine")
 
         r_near = int(np.floor(p.support_near_px))
         near = cv2.dilate(edges, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_near + 1, 2 * r_near + 1))) \

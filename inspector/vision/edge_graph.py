@@ -607,13 +607,38 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
             for j0, j1 in zip(js[:-1], js[1:]):
                 if alive[i, j0] and alive[i, j1] and abs(t_long[i, j1] - t_long[i, j0]) < min_separation_px:
                     alive[i, j0 if wts[j0] < wts[j1] else j1] = False
-    cache: dict[tuple[int, int, int, int], float] = {}
+    ok_px = dist_px <= near_px
+
+    def line_profile(line: np.ndarray):
+        """Cumulative support along a whole line, sampled at 1 px of its parameter t."""
+        p0, p1, ok = border_points(line[None], w, h)
+        if not ok[0]:
+            return None
+        d = np.array([-line[1], line[0]])
+        t0, t1 = sorted((float(p0[0] @ d), float(p1[0] @ d)))
+        ts = np.arange(np.floor(t0), np.ceil(t1) + 1.0)
+        foot = -line[2] * line[:2]  # the point of the line closest to the origin
+        q = foot[None] + ts[:, None] * d[None]
+        u = np.clip(np.rint(q[:, 0]).astype(int), 0, w - 1)
+        v = np.clip(np.rint(q[:, 1]).astype(int), 0, h - 1)
+        return ts[0], np.concatenate([[0], np.cumsum(ok_px[v, u])])
+
+    prof_long = [line_profile(long_lines[i]) for i in range(la)]
+    prof_short = [line_profile(short_lines[j]) for j in range(lb)]
 
     def support(a: tuple[int, int], b: tuple[int, int]) -> float:
-        key = (a[0], a[1], b[0], b[1])
-        if key not in cache:
-            cache[key] = segment_support(dist_px, pts[a], pts[b], near_px)
-        return cache[key]
+        if a[0] == b[0]:
+            prof, ta, tb = prof_long[a[0]], t_long[a], t_long[b]
+        else:
+            prof, ta, tb = prof_short[a[1]], t_short[a], t_short[b]
+        if prof is None:
+            return 0.0
+        t_start, cs = prof
+        i0, i1 = sorted((int(round(ta - t_start)), int(round(tb - t_start))))
+        i0, i1 = max(i0, 0), min(i1, len(cs) - 2)
+        if i1 <= i0:
+            return 0.0
+        return float(cs[i1 + 1] - cs[i0]) / (i1 + 1 - i0)
 
     def edges_of(alive_mask: np.ndarray) -> list[tuple[tuple[int, int], tuple[int, int], float]]:
         out = []
