@@ -29,7 +29,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine may be shared)")
     parser.add_argument("--crop", default="256x144",
-                        help="unet: random training crops WxH of the 480x272 input, or 'none'")
+                        help="random training crops WxH of the network input (unet 480x272, preseg 400x240), or 'none'")
     parser.add_argument("--max-images", type=int, default=None, help="use at most this many images")
     parser.add_argument("--data-note", default="", help="free text describing the data for the manifest")
     parser.add_argument("--synthetic", type=int, default=0,
@@ -67,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
             cw, ch = (int(v) for v in str(args.crop).lower().split("x"))
         except ValueError:
             raise InspectorError(f"--crop {args.crop!r}: expected WxH (e.g. 256x144) or none") from None
-        if cw % 16 or ch % 16 or not (16 <= cw <= 480 and 16 <= ch <= 272):
-            raise InspectorError(f"--crop {args.crop}: W and H must be multiples of 16 within 480x272")
+        iw, ih = (480, 272) if args.kind == "unet" else (400, 240)
+        if cw % 16 or ch % 16 or not (16 <= cw <= iw and 16 <= ch <= ih):
+            raise InspectorError(f"--crop {args.crop}: W and H must be multiples of 16 within {iw}x{ih}")
         crop = (cw, ch)
     cfg = TrainConfig(kind=args.kind, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                       threads=args.threads, max_images=args.max_images, crop_wh=crop)

@@ -35,7 +35,7 @@ def write_manifest(out_dir: str | Path, result: dict, data_note: str) -> None:
             "optimizer": "Adam, cosine decay, BCE + soft Dice, from scratch (no pretrained weights)",
             "architecture": f"depthwise-separable U-Net, stride-2 stem, 4 levels, base {cfg.base}",
             "label_erosion_px": result["erode_px"],
-            "train_crop": list(cfg.crop_wh) if cfg.crop_wh and cfg.kind == "unet" else "full input",
+            "train_crop": list(cfg.crop_wh) if cfg.crop_wh else "full input",
             "n_train": result["n_train"],
             "n_val": result["n_val"],
             "trained_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),

@@ -37,7 +37,7 @@ class TrainConfig:
     threads: int = 1  # torch threads: the machine is shared
     val_fraction: float = 0.1
     max_images: int | None = None
-    crop_wh: tuple[int, int] | None = (256, 144)  # random training crops (unet); None = full input
+    crop_wh: tuple[int, int] | None = (256, 144)  # random training crops; None = full input
 
 
 def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, command: str,
@@ -82,7 +82,7 @@ def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig,
         te = time.perf_counter()
         for s in range(steps_per_epoch):
             idx = perm[s * cfg.batch:(s + 1) * cfg.batch]
-            batch = [augment(*_crop(xs[i], ys[i], cfg.crop_wh if cfg.kind == "unet" else None, rng), rng)
+            batch = [augment(*_crop(xs[i], ys[i], cfg.crop_wh, rng), rng)
                      for i in idx]
             xb = to_tensor(np.stack([b[0] for b in batch]))
             yb = torch.from_numpy(np.stack([b[1] for b in batch]))[:, None]
