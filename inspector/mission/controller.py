@@ -317,6 +317,8 @@ class MissionController:
                 continue
             r: FrameResult = job.result()
             self.watchdog.beat("localizer")
+            if r.note:
+                self.event(f"frame {r.frame}: {r.note}", logging.WARNING)
             rate.append(now)
             rate = [x for x in rate if now - x < 5.0]
             self.sh.proc_fps = (len(rate) - 1) / max(rate[-1] - rate[0], 1e-3) if len(rate) > 1 else 0.0

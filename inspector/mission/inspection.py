@@ -138,6 +138,7 @@ class FrameResult:
     detector_ms: float
     total_ms: float
     plausible: bool = False  # set by the controller: the implied vision offset is within its bound
+    note: str = ""  # a pipeline event worth logging (re-anchoring), "" otherwise
 
 
 class FramePipeline:
@@ -168,11 +169,19 @@ class FramePipeline:
         self.n_frames = 0
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
+        self.reanchor_gap_s = 1.0  # a gap between processed frames longer than this resets the tracks [s]
+        self.n_reanchors = 0
+        self._assoc_params: AssociationParams | None = None
+        self._anchored = False  # the association had ids in this row (an anchor was seen)
+        self._last_t_s: float | None = None
 
     def start_row(self, rp: RowPlan, init: str = "any") -> None:
         """New associator and filter for the row (the association is per row)."""
         self.row = rp.row
-        self.associator = Associator(self.plant, self.cam, rp.row, AssociationParams(direction=rp.direction, init=init))
+        self._assoc_params = AssociationParams(direction=rp.direction, init=init)
+        self.associator = Associator(self.plant, self.cam, rp.row, self._assoc_params)
+        self._anchored = False
+        self._last_t_s = None
 
         def assoc(frame, t_s, dets, image, pred):
             a = self.associator.update(frame, t_s, dets, image, pred)
@@ -191,8 +200,24 @@ class FramePipeline:
         self.last_association = None
         if self.localizer is None:
             raise InspectorError("FramePipeline.process before start_row")
+        note = ""
+        gap_s = frame.t_s - self._last_t_s if self._last_t_s is not None else 0.0
+        self._last_t_s = frame.t_s
+        if self._anchored and self.associator.initialised and gap_s > self.reanchor_gap_s:
+            # the LK tracks cannot bridge this gap (they would carry ids to the neighbouring columns):
+            # drop them and re-anchor from the predicted pose below
+            self.associator = Associator(self.plant, self.cam, self.row, self._assoc_params)
+            note = f"no frame for {gap_s:.1f} s: tracks dropped, re-anchoring from the predicted pose"
         est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
         a = self.last_association
+        if a is not None and self.associator.initialised:
+            self._anchored = True
+        elif a is not None and self._anchored and est.pose is not None:
+            # tracking lost after the anchor: ids from the model projected with the filter's pose
+            n = seed_association_from_pose(self.associator, a, est.pose)
+            if n:
+                self.n_reanchors += 1
+                note = (note + "; " if note else "") + f"association re-anchored from the predicted pose ({n} modules)"
         cam_vehicle = None
         if tel is not None:
             pos, _, _ = self.localizer.telemetry_to_model(tel)
@@ -248,7 +273,74 @@ class FramePipeline:
         t2 = time.perf_counter()
         return FrameResult(frame.index, frame.t_s, est, len(dets.modules), n_assoc, bench_end,
                            a.status if a is not None else "none", written, cam_vehicle,
-                           (t1 - t0) * 1e3, (t2 - t0) * 1e3)
+                           (t1 - t0) * 1e3, (t2 - t0) * 1e3, note=note)
+
+
+def seed_association_from_pose(associator: Associator, association, pose: Pose, max_frac: float = 0.3,
+                               min_modules: int = 4) -> int:
+    """Re-anchor an uninitialised associator: ids of this frame's tracks from the model projected
+    with a predicted pose.
+
+    Every detection is matched to the nearest projected module centre of the inspected row. The
+    seed is accepted only when it is unambiguous: at least `min_modules` detections lie within
+    `max_frac` of the projected column spacing of a module (each module used once), and they
+    cover at least half of the detections near the row. The tracks then carry the ids from the
+    next frame on (the associator's own propagation and gap re-checks apply).
+
+    Parameters
+    ----------
+    associator : the Associator (not initialised)
+    association : its Association of this frame (detections with track ids)
+    pose : predicted T_world_from_cam in the plant frame
+    max_frac : acceptance radius as a fraction of the projected column spacing [-]
+    min_modules : fewest matched detections [-]
+
+    Returns
+    -------
+    int : the number of tracks seeded (0: not re-anchored)
+    """
+    from inspector.camera import project_points
+
+    ch = associator.chain
+    cells = [(l, k, ch.module_index(l, k)) for l in range(ch.n_lines) for k in range(len(ch))
+             if ch.module_index(l, k) >= 0]
+    if not cells or associator.initialised:
+        return 0
+    plant = associator.plant
+    uv, depth = project_points(associator.cam, pose, plant.centers_m[[c[2] for c in cells]])
+    ok = depth > 0
+    if ok.sum() < 2:
+        return 0
+    # projected column spacing near the image centre [px]
+    k_arr = np.array([c[1] for c in cells])
+    l_arr = np.array([c[0] for c in cells])
+    steps = [np.linalg.norm(uv[i] - uv[j]) for i in range(len(cells)) for j in (i + 1,)
+             if j < len(cells) and ok[i] and ok[j] and l_arr[i] == l_arr[j] and k_arr[j] == k_arr[i] + 1]
+    if not steps:
+        return 0
+    spacing = float(np.median(steps))
+    radius = max_frac * spacing
+    dets = [x for x in association.detections if x.track_id >= 0]
+    if not dets:
+        return 0
+    c = np.array([np.asarray(x.detection.center_px, float) for x in dets])
+    d = np.linalg.norm(c[:, None, :] - uv[None, :, :], axis=2)
+    d[:, ~ok] = np.inf
+    j = np.argmin(d, axis=1)
+    dmin = d[np.arange(len(dets)), j]
+    near = dmin < 1.0 * spacing  # detections of the inspected row (neighbour rows are far)
+    good = dmin < radius
+    used: dict[int, int] = {}
+    for i in np.argsort(dmin):
+        if good[i] and int(j[i]) not in used:
+            used[int(j[i])] = int(i)
+    if len(used) < min_modules or len(used) < 0.5 * max(int(near.sum()), 1):
+        return 0
+    for cj, i in used.items():
+        l, k, _ = cells[cj]
+        associator.track_k[int(dets[i].track_id)] = (int(l), int(k))
+    associator.initialised = True
+    return len(used)
 
 
 # --------------------------------------------------------------------------- anchor confirmation

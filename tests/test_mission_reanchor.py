@@ -1,0 +1,86 @@
+"""Re-anchoring the association mid-row from a predicted pose (after a camera stall or a long
+vision loss the LK tracks cannot bridge): synthetic flights with neighbouring rows in view."""
+
+import numpy as np
+import pytest
+
+from inspector.types import Pose
+from inspector.vision.association import AssociationParams, Associator
+from inspector.mission.inspection import seed_association_from_pose
+from tests import scenes
+
+
+@pytest.fixture(scope="module")
+def world():
+    return scenes.make_plant(), scenes.small_camera()
+
+
+def _score(plant, tf, a):
+    centres = tf.visible_px.mean(axis=1)
+    ok = bad = 0
+    for ad in a.detections:
+        if ad.module_id is None:
+            continue
+        j = int(np.argmin(np.linalg.norm(centres - np.asarray(ad.detection.center_px), axis=1)))
+        if plant.ids[tf.visible_idx[j]] == ad.module_id:
+            ok += 1
+        else:
+            bad += 1
+    return ok, bad
+
+
+def _shifted(pose: Pose, d_m) -> Pose:
+    return Pose(pose.r_world_from_cam, pose.position_m + np.asarray(d_m, float))
+
+
+def _fly_after_seed(plant, cam, pose_error_m, n=8, start_m=13.0, seed=5):
+    """Fresh end-only associator mid-row (no end in view), seeded from a perturbed pose on the first
+    frame; returns (tracks seeded, correct ids, wrong ids) over the following frames."""
+    poses = scenes.flight_poses(plant, 1, start_m, 0.33, n, standoff_m=16, wobble_deg=0.5)
+    assoc = Associator(plant, cam, 1, AssociationParams(direction=1, init="end"))
+    rng = np.random.default_rng(seed)
+    seeded = ok = bad = 0
+    for k, pose in enumerate(poses):
+        tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+        img = scenes.render(plant, cam, pose, seed=k)
+        dets = scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=0.04, n_false=2, cam=cam)
+        a = assoc.update(k, k / 3.0, dets, img, None)
+        if k == 0:
+            assert a.status == "uninitialised"  # mid-bench: the associator alone cannot start
+            seeded = seed_association_from_pose(assoc, a, _shifted(pose, pose_error_m))
+            if not seeded:
+                return 0, 0, 0
+            continue
+        o, b = _score(plant, tf, a)
+        ok, bad = ok + o, bad + b
+    return seeded, ok, bad
+
+
+def test_seed_from_a_good_prediction_gives_correct_ids(world):
+    plant, cam = world
+    axis = plant.row_axis(1)
+    seeded, ok, bad = _fly_after_seed(plant, cam, 0.25 * axis + np.array([0.0, 0.1, 0.15]))
+    assert seeded >= 8
+    assert ok >= 7 * 10 and bad == 0, (ok, bad)
+
+
+def test_ambiguous_prediction_is_refused(world):
+    plant, cam = world
+    axis = plant.row_axis(1)
+    w = float(np.median([m.width_m for m in plant.modules]))
+    # half a column off along the row: the nearest module is no better than its neighbour
+    seeded, ok, bad = _fly_after_seed(plant, cam, 0.5 * w * axis)
+    assert seeded == 0
+
+
+def test_initialised_associator_is_not_reseeded(world):
+    plant, cam = world
+    pose = scenes.flight_poses(plant, 1, -8.0, 0.33, 1, standoff_m=16)[0]
+    assoc = Associator(plant, cam, 1, AssociationParams(direction=1, init="end"))
+    tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+    dets = scenes.detections_from_truth(tf, np.random.default_rng(0), noise_px=1.0, cam=cam)
+    a = assoc.update(0, 0.0, dets, scenes.render(plant, cam, pose), None)
+    assert assoc.initialised  # the row start is in view
+    before = dict(assoc.track_k)
+    assert seed_association_from_pose(assoc, a, _shifted(pose, 3.0 * plant.row_axis(1))) == 0
+    assert assoc.track_k == before
