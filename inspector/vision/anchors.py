@@ -331,6 +331,27 @@ def _locate_in_wide(s: Structure, li: int, a: int, b: int, c: np.ndarray, along:
 # --------------------------------------------------------------------------- bench ends
 
 
+def _same_column(s: Structure, ends: list[tuple[int, int]], along: np.ndarray, tol_px: float) -> bool:
+    """True when the given end modules (one per line, lines top -> bottom) stack as one column.
+
+    Going down the column, each module's centre is the previous one's centre moved by that
+    module's own height vector (bottom-edge midpoint minus top-edge midpoint): in an oblique
+    view the column runs slanted to the line normal, so comparing along-line coordinates alone
+    would reject a true end.
+    """
+    cs = [np.asarray(s.detections[s.lines[li].members[k]].corners_px, float) for li, k in ends]
+    nrm = np.array([-along[1], along[0]])
+    if nrm[1] < 0:
+        nrm = -nrm
+    for c0, c1 in zip(cs[:-1], cs[1:]):
+        o = np.argsort(c0 @ nrm)
+        down = c0[o[2:]].mean(axis=0) - c0[o[:2]].mean(axis=0)
+        pred = c0.mean(axis=0) + down
+        if abs((c1.mean(axis=0) - pred) @ along) > tol_px:
+            return False
+    return True
+
+
 def detect_bench_ends(s: Structure, image: np.ndarray | None, width: int, height: int,
                       params: AnchorParams = AnchorParams()) -> list[BenchEndAnchor]:
     """Row-group ends with nothing beyond them (see the module docstring)."""
@@ -346,15 +367,11 @@ def detect_bench_ends(s: Structure, image: np.ndarray | None, width: int, height
                 ends.append((li, k))
             along = s.lines[group[0]].direction
             sign = -1.0 if side == "start" else 1.0
-            ts = []
-            for li, k in ends:
-                ts.append(np.asarray(s.detections[s.lines[li].members[k]].center_px, float) @ along)
             w = float(np.median(s.extents_px[[s.lines[li].members[k] for li, k in ends], 0]))
             h = float(np.median(s.extents_px[[s.lines[li].members[k] for li, k in ends], 1]))
-            t_end = max(ts) if side == "end" else min(ts)
             # every line of the group ends at the same column (a line whose end module was
             # missed is one pitch short: then this is not a confirmed end in this frame)
-            if (np.abs(np.asarray(ts) - t_end) > params.align_tol * w).any():
+            if not _same_column(s, ends, along, params.align_tol * w):
                 continue
             ok = True
             score = float("inf")

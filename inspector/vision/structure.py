@@ -342,6 +342,65 @@ def group_rows(offsets_px: Sequence[float], heights_px: Sequence[float], factor:
     return [tuple(g) for g in groups]
 
 
+def vanishing_point_deviation_deg(points_px: np.ndarray, dirs: np.ndarray, weights: np.ndarray,
+                                  tol_deg: float) -> np.ndarray:
+    """Angle of each line to the direction towards the best common vanishing point [deg].
+
+    Lines parallel in the world converge in a perspective image, so a strongly oblique view of
+    a row (PPB's approach to the bench end) fails a plain angle check although every line is a
+    line of modules. The vanishing point (homogeneous, possibly at infinity) is chosen among the
+    intersections of line pairs as the one most lines (by weight) point at within `tol_deg`, then
+    refined by weighted least squares on its inlier lines.
+
+    Parameters
+    ----------
+    points_px : (L, 2) a point of each line (undistorted px)
+    dirs : (L, 2) unit line directions
+    weights : (L,) line weights (e.g. member counts)
+    tol_deg : inlier tolerance of the vote [deg]
+    """
+    p = np.asarray(points_px, float)
+    d = np.asarray(dirs, float)
+    w = np.asarray(weights, float)
+    n = len(p)
+    # homogeneous lines l = (a, b, c): a x + b y + c = 0, normal (a, b) unit
+    nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    lines = np.concatenate([nrm, -(nrm * p).sum(axis=1, keepdims=True)], axis=1)
+
+    def dev_to(v: np.ndarray) -> np.ndarray:
+        to = np.stack([v[0] - v[2] * p[:, 0], v[1] - v[2] * p[:, 1]], axis=1)
+        nt = np.linalg.norm(to, axis=1)
+        c = np.abs((to * d).sum(axis=1)) / np.maximum(nt, 1e-12)
+        return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+
+    best, best_score = None, -1.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = np.cross(lines[i], lines[j])
+            if np.linalg.norm(v) < 1e-12:
+                continue
+            v = v / np.linalg.norm(v)
+            score = float(w[dev_to(v) <= tol_deg].sum())
+            if score > best_score:
+                best, best_score = v, score
+    if best is None:
+        return np.full(n, 180.0)
+    inl = dev_to(best) <= tol_deg
+    if inl.sum() < 3:  # two lines always meet somewhere: no evidence of a common vanishing point
+        return np.full(n, 180.0)
+    _, _, vt = np.linalg.svd(lines[inl] * w[inl, None])
+    v = vt[-1]
+    if (dev_to(v)[inl] <= tol_deg).all():
+        best = v
+    # a vanishing point among the lines is a fan of crossing lines, not a perspective row
+    spread = float(np.ptp(p[inl] @ nrm[inl].mean(axis=0))) if inl.any() else 0.0
+    if abs(best[2]) > 1e-12:
+        vp = best[:2] / best[2]
+        if np.linalg.norm(p[inl] - vp, axis=1).min() < 2.0 * max(spread, 1.0):
+            return np.full(n, 180.0)
+    return dev_to(best)
+
+
 # --------------------------------------------------------------------------- pipeline
 
 
@@ -396,6 +455,10 @@ def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
     ang = np.arctan2(dirs[:, 1], dirs[:, 0])
     ref = float(np.arctan2((np.sin(ang) * wts).sum(), (np.cos(ang) * wts).sum()))
     dev = np.degrees(np.abs((ang - ref + np.pi) % (2 * np.pi) - np.pi))
+    if (dev > params.parallel_tol_deg).any() and len(groups) >= 2:
+        # an oblique view: parallel rows converge to a common vanishing point in the image
+        cents = np.array([centres_u[g].mean(axis=0) for g in groups])
+        dev = np.minimum(dev, vanishing_point_deviation_deg(cents, dirs, wts, params.parallel_tol_deg))
     parallel = dev <= params.parallel_tol_deg
     dropped["not_parallel"] = int(sum(len(g) for g, p in zip(groups, parallel) if not p))
     groups = [g for g, p in zip(groups, parallel) if p]
