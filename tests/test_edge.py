@@ -525,3 +525,20 @@ def test_raster_refinement_matches_the_point_refinement():
     assert eg.hausdorff_line_distance(np.vstack([a, b]), 800, 450)[0, 1] < 0.05
     truth = eg.line_through(np.array([0.0, 200.0]), np.array([799.0, 208.0]))
     assert eg.hausdorff_line_distance(np.vstack([b, truth[None]]), 800, 450)[0, 1] < 0.6
+
+
+def test_clutter_and_empty_images_do_not_break_the_pipeline():
+    """Random texture, stripes and a blank frame: no exception, (almost) nothing detected."""
+    rng = np.random.default_rng(9)
+    det = EdgeDetector()
+    noise = cv2.resize(rng.uniform(0, 255, (135, 240, 3)).astype(np.uint8), (1920, 1080))
+    stripes = np.zeros((1080, 1920, 3), np.uint8)
+    for k in range(0, 1920, 37):
+        cv2.line(stripes, (k, 0), (k + 300, 1079), (255, 255, 255), 3)
+    for k in range(0, 1080, 53):
+        cv2.line(stripes, (0, k), (1919, k + 40), (200, 200, 200), 2)
+    for img in (noise, stripes, np.zeros((1080, 1920, 3), np.uint8), np.full((540, 960, 3), 128, np.uint8)):
+        res = det.analyze(img)
+        assert res.detections.method == "edge" and res.detections.timings_ms["total"] > 0
+        assert len(res.vertices_px) == len(res.vertex_rc) == len(res.vertex_component)
+    assert len(det.analyze(noise).detections.modules) <= 3

@@ -697,9 +697,9 @@ class EdgeDetector:
             vp_long, vp_short, in_l, in_s, perp_err = eg.orthogonal_vanishing_directions(
                 nl, l_w, ns, s_w, tol, np.radians(p.perp_tol_deg))
             debug["perp_error_deg"] = float(np.degrees(perp_err))
-            l_cl, s_cl, s_ext, s_w = l_cl[in_l], s_cl[in_s], s_ext[in_s], s_w[in_s]
+            l_cl, l_w, s_cl, s_ext, s_w = l_cl[in_l], l_w[in_l], s_cl[in_s], s_ext[in_s], s_w[in_s]
         else:
-            l_cl, s_cl, s_ext, s_w = l_cl[:0], s_cl[:0], s_ext[:0], s_w[:0]
+            l_cl, l_w, s_cl, s_ext, s_w = l_cl[:0], l_w[:0], s_cl[:0], s_ext[:0], s_w[:0]
         clock.lap("sphere")
         # refit the surviving lines to their edge pixels, then merge lines that met
         l_cl, _ = eg.refine_lines_raster(l_cl, long_map, p.refine_band_px, iterations=p.refine_iterations)
