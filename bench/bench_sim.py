@@ -86,6 +86,7 @@ def sim_process_rates(duration_s: float = 6.0, render: bool = True) -> dict:
         counts: collections.Counter = collections.Counter()
         t_first = None
         n_truth0 = None
+        n_truth_end = None
         deadline = time.monotonic() + duration_s + 10.0
         while time.monotonic() < deadline:
             msg = listener.recv_match(blocking=True, timeout=0.5)
@@ -98,9 +99,12 @@ def sim_process_rates(duration_s: float = 6.0, render: bool = True) -> dict:
                 t_first, n_truth0 = now, rx.n_received
             if now - t_first <= duration_s:
                 counts[(msg.get_srcComponent(), msg.get_type())] += 1
-            elif proc.poll() is not None:
-                break
-        n_truth = rx.n_received - (n_truth0 or 0)
+            else:
+                if n_truth_end is None:
+                    n_truth_end = rx.n_received
+                if proc.poll() is not None:
+                    break
+        n_truth = (n_truth_end if n_truth_end is not None else rx.n_received) - (n_truth0 or 0)
         proc.wait(timeout=20)
         stop.set()
         rendered = frames[0] - f0
