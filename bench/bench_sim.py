@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -53,9 +54,10 @@ def sim_process_rates(duration_s: float = 6.0, render: bool = True) -> dict:
     from pymavlink import mavutil
 
     from sitl.truth_channel import TruthReceiver
-    from tests.conftest import free_udp_port
 
-    port = free_udp_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("0.0.0.0", 0))
+        port = s.getsockname()[1]
     listener = mavutil.mavlink_connection(f"udpin:0.0.0.0:{port}", source_system=245, source_component=190)
     stop = threading.Event()
     frames = [0]
