@@ -26,7 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
-from inspector.vision.structure import Structure
+from inspector.vision.structure import Structure, side_widths
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,7 +146,7 @@ class _LinePatches:
         self.line = ln
         self.along = ln.direction
         idx = list(ln.members)
-        self.w = float(np.median(s.extents_px[idx, 0]))
+        self.w = float(np.median(side_widths(np.array([s.detections[i].corners_px for i in idx], float), self.along)))
         self.h = float(np.median(s.extents_px[idx, 1]))
         self._joint_ref: np.ndarray | None = None
         self._joint_spread = 0.0
@@ -264,24 +264,32 @@ def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = A
             # narrow pairs of the cluster when there are any
             narrow = [k for k in cl if not wide_of.get((items[k][0], items[k][1]), False)]
             use = sorted(narrow or cl, key=lambda k: s.lines[items[k][0]].offset_px)
-            if len(use) == 1 or not narrow:
-                pts = []
-                offs = [s.lines[j].offset_px for j in s.rows[gi]]
+            shifts = [0.0 if narrow else _locate_in_wide(s, items[k][0], items[k][1], items[k][2], along, gray, params)
+                      for k in use]
+            shift = along * float(np.mean(shifts))
+            offs = [s.lines[j].offset_px for j in s.rows[gi]]
+            top_line, bot_line = s.rows[gi][0], s.rows[gi][-1]
+            if items[use[0]][0] == top_line and items[use[-1]][0] == bot_line and len(use) > 1:
+                # midway between the facing bench ends, at mid-height: the outer corners
+                top, bot = spans[use[0]], spans[use[-1]]
+                c = np.mean([top[2][0], top[3][0], bot[2][1], bot[3][1]], axis=0) + shift
+            else:
                 nrm = np.array([-along[1], along[0]])
                 if nrm[1] < 0:
                     nrm = -nrm
-                for k in use:
+                pts = []
+                for k, sh in zip(use, shifts):
                     li, a, b, _ = items[k]
                     fa, fb = spans[k][2], spans[k][3]
-                    c = np.mean([fa[0], fa[1], fb[0], fb[1]], axis=0)
-                    if not narrow and gray is not None:
-                        c = _locate_in_wide(s, li, a, b, c, along, gray, params)
-                    # a single line's point moves to the mid-height of the row group
-                    pts.append(c + nrm * (0.5 * (min(offs) + max(offs)) - s.lines[li].offset_px))
+                    c = np.mean([fa[0], fa[1], fb[0], fb[1]], axis=0) + along * sh
+                    # a line's point moves to the mid-height of the row group along the
+                    # modules' own height direction (slanted in an oblique view)
+                    hv = 0.5 * (_down_vector(np.asarray(s.detections[s.lines[li].members[a]].corners_px, float), along)
+                                + _down_vector(np.asarray(s.detections[s.lines[li].members[b]].corners_px, float), along))
+                    dn = float(hv @ nrm)
+                    move = 0.5 * (min(offs) + max(offs)) - s.lines[li].offset_px
+                    pts.append(c + (hv * move / dn if abs(dn) > 1e-6 else nrm * move))
                 c = np.mean(pts, axis=0)
-            else:
-                top, bot = spans[use[0]], spans[use[-1]]
-                c = np.mean([top[2][0], top[3][0], bot[2][1], bot[3][1]], axis=0)
             its = [items[k] for k in sorted(cl, key=lambda k: s.lines[items[k][0]].offset_px)]
             out.append(GapAnchor(gi, tuple((li, a, b) for li, a, b, _ in its), (float(c[0]), float(c[1])),
                                  float(max(it[3] for it in its))))
@@ -306,26 +314,55 @@ def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: f
     return False
 
 
-def _locate_in_wide(s: Structure, li: int, a: int, b: int, c: np.ndarray, along: np.ndarray, gray: np.ndarray,
-                    params: AnchorParams) -> np.ndarray:
-    """Gap centre inside a wide spacing (a gap next to a missed module): on the side whose
-    patch is least like the modules."""
+def _locate_in_wide(s: Structure, li: int, a: int, b: int, along: np.ndarray, gray: np.ndarray | None,
+                    params: AnchorParams) -> float:
+    """Along-line shift [px] of the gap centre from the middle of a wide spacing a -> b.
+
+    A wide spacing is either a bench gap wider than a module (the gap fills the span: shift 0)
+    or a missed module next to a narrower gap. The missed module is where a module-sized patch
+    at one end of the span looks like the module interiors while the rest does not; the gap
+    centre is then the middle of the rest of the span.
+    """
+    if gray is None:
+        return 0.0
     lp = _LinePatches(s, li, gray, params)
     fa = _facing(lp.corners(a), along, True).mean(axis=0)
     fb = _facing(lp.corners(b), along, False).mean(axis=0)
     span = float((fb - fa) @ along)
-    g = max(span - 1.02 * lp.w, 0.1 * lp.w)
+    pitch = 1.02 * lp.w
+    if span < pitch + 0.3 * lp.w:  # no room for a module and a gap
+        return 0.0
     refs = [r for r in (lp.interior(a), lp.interior(b)) if r is not None]
-    best, best_d = c, -1.0
-    for centre in (fa + along * 0.5 * g, fb - along * 0.5 * g):
-        h = patch_histogram(gray, centre, along, max(0.4 * g, 0.1 * lp.w), 0.5 * params.patch_height * lp.h,
-                            params.hist_bins)
-        if h is None or not refs:
-            continue
-        d = min(hist_distance(h, r) for r in refs)
-        if d > best_d:
-            best, best_d = centre, d
-    return np.asarray(best, float)
+    if not refs:
+        return 0.0
+    half_h = 0.5 * params.patch_height * lp.h
+
+    def module_like(centre: np.ndarray) -> float:
+        h = patch_histogram(gray, centre, along, 0.3 * lp.w, half_h, params.hist_bins)
+        return float("inf") if h is None else min(hist_distance(h, r) for r in refs)
+
+    rest = span - pitch
+    d_a = module_like(fa + along * 0.5 * pitch)  # a missed module right after a
+    d_b = module_like(fb - along * 0.5 * pitch)  # ... or right before b
+    d_gap_a = module_like(fb - along * 0.5 * rest)  # the rest of the span if the module is at a
+    d_gap_b = module_like(fa + along * 0.5 * rest)
+    cands = []
+    if d_a < params.min_hist_dist and d_gap_a >= params.min_hist_dist:
+        cands.append((d_a, 0.5 * span - 0.5 * rest))  # gap centre moves towards b
+    if d_b < params.min_hist_dist and d_gap_b >= params.min_hist_dist:
+        cands.append((d_b, -(0.5 * span - 0.5 * rest)))
+    if not cands:
+        return 0.0
+    return float(min(cands)[1])
+
+
+def _down_vector(corners: np.ndarray, along: np.ndarray) -> np.ndarray:
+    """A quad's height vector: bottom-edge midpoint minus top-edge midpoint [px]."""
+    nrm = np.array([-along[1], along[0]])
+    if nrm[1] < 0:
+        nrm = -nrm
+    o = np.argsort(np.asarray(corners, float) @ nrm)
+    return corners[o[2:]].mean(axis=0) - corners[o[:2]].mean(axis=0)
 
 
 # --------------------------------------------------------------------------- bench ends

@@ -190,6 +190,18 @@ def extents_along(corners_px: np.ndarray, direction: np.ndarray) -> np.ndarray:
     return np.stack([np.ptp(c @ d, axis=1), np.ptp(c @ nrm, axis=1)], axis=1)
 
 
+def side_widths(corners_px: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """(N,) distance along `direction` between the midpoints of each quad's two side edges [px].
+
+    Unlike the extent (`extents_along`), this is the module's own width seen along the line: an
+    obliquely viewed module is a parallelogram whose extent along the line also contains the
+    slant of its side edges, which would make the spacing ratios of one line vary with the
+    view angle (near and far modules of an oblique PPA1 view differ by ~25 %).
+    """
+    t = np.sort(np.asarray(corners_px, float).reshape(-1, 4, 2) @ np.asarray(direction, float), axis=1)
+    return 0.5 * (t[:, 2] + t[:, 3]) - 0.5 * (t[:, 0] + t[:, 1])
+
+
 def representative_size(extents_px: np.ndarray, percentile: float = 75.0) -> tuple[float, float]:
     """The (along, across) size of the box at the given percentile of box area [px]."""
     if len(extents_px) == 0:
@@ -472,7 +484,7 @@ def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
         o = np.argsort(t)
         members = tuple(int(x) for x in np.asarray(g)[o])
         t_sorted = t[o]
-        positions, spacings = sequence_line(t_sorted, ext[list(members), 0], params.gap_th)
+        positions, spacings = sequence_line(t_sorted, side_widths(corners[list(members)], d), params.gap_th)
         built.append((float(c @ down), members, positions, t_sorted, c, d, spacings))
     built.sort(key=lambda b: b[0])
     lines = tuple(Line(m, p, t, c, d, off, sp) for off, m, p, t, c, d, sp in built)
