@@ -72,7 +72,9 @@ class EdgeParams:
     cluster_distance_px : Hausdorff distance at which clustering stops [px]
     segment_gap_px : short segments further apart than this along their direction are never
         clustered together (column edges of different rows) [px]
-    extent_margin_px : a vertex must lie within this of its short line's segment [px] (< 0:
+    long_run_gap_px : long lines are split where their edge support has a gap longer than
+        this (bench gaps, non-collinear benches) and each run is refitted alone [px] (0: off)
+    extent_margin_px : a vertex must lie within this of its lines' segments [px] (< 0:
         no limit)
     min_vertex_separation_px : of two vertices closer than this on one long line only the
         one on the heavier short line is kept [px]
@@ -123,6 +125,7 @@ class EdgeParams:
     refine_band_px: float = 5.0
     refine_iterations: int = 2
     segment_gap_px: float = 60.0
+    long_run_gap_px: float = 15.0
     min_vertex_separation_px: float = 3.0
     extent_margin_px: float = 8.0
     cluster_distance_px: float = 6.0
@@ -589,13 +592,15 @@ class EdgeDetector:
             self._rect[key] = make_rectification(self.camera, width, height, self.params.max_dim_px)
         return self._rect[key]
 
-    def _cells(self, l_sorted, s_sorted, s_ext, s_w, dist):
+    def _cells(self, l_sorted, s_sorted, s_ext, s_w, dist, l_ext=None, l_w=None):
         """Graph, its 4-cycles and the size/aspect filters -> (graph, cells, quads, scores, vids)."""
         p = self.params
         graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min,
                                     short_extents=s_ext if p.extent_margin_px >= 0 else None,
                                     extent_margin_px=p.extent_margin_px, short_weights=s_w,
-                                    min_separation_px=p.min_vertex_separation_px)
+                                    min_separation_px=p.min_vertex_separation_px,
+                                    long_extents=l_ext if p.extent_margin_px >= 0 else None,
+                                    long_weights=l_w if l_ext is not None else None)
         cycles = eg.simple_4_cycles(graph.adjacency())
         support = {(int(a), int(b)): float(s) for (a, b), s in zip(graph.edges, graph.edge_support)}
         if p.module_size_m is not None:
@@ -706,8 +711,19 @@ class EdgeDetector:
         s_cl, _ = eg.refine_lines_raster(s_cl, short_map, p.refine_band_px, s_ext, iterations=p.refine_iterations)
         l_cl, l_w, _ = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px)
         s_cl, s_w, s_ext = _merge(s_cl, s_w, ww, wh, p.cluster_distance_px, s_ext, p.segment_gap_px)
+        l_ext = None
+        if p.long_run_gap_px > 0 and len(l_cl):
+            # one segment per supported run (benches need not be collinear), refitted alone
+            r_sup = max(int(np.floor(p.support_near_px)), 0)
+            l_sup = cv2.dilate(long_map, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_sup + 1, 2 * r_sup + 1))) > 0
+            par, l_ext, l_w = eg.support_runs(l_cl, l_sup, p.long_run_gap_px, p.short_weight_min)
+            l_cl, _ = eg.refine_lines_raster(l_cl[par], long_map, p.refine_band_px, l_ext,
+                                             iterations=p.refine_iterations)
+            l_cl, l_w, l_ext = _merge(l_cl, l_w, ww, wh, p.cluster_distance_px, l_ext, p.long_run_gap_px)
         centre = np.array([(ww - 1) / 2.0, (wh - 1) / 2.0])
-        l_sorted, _ = _sort_lines(l_cl, centre, 1)
+        l_sorted, l_order = _sort_lines(l_cl, centre, 1)
+        if l_ext is not None:
+            l_ext, l_w = l_ext[l_order], l_w[l_order]
         s_sorted, s_order = _sort_lines(s_cl, centre, 0)
         s_ext, s_w = s_ext[s_order], s_w[s_order]
         clock.lap("refine")
@@ -718,7 +734,7 @@ class EdgeDetector:
         dist = np.where(near > 0, np.float32(0.0), np.float32(np.inf))  # 0 = an edge within support_near_px
         if len(s_sorted):
             s_ext = eg.support_extents(s_sorted, s_ext, near > 0, p.short_max_gap_px + 2.0)
-        graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist)
+        graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w)
         # lines that bound no accepted cell (cell-grid lines, busbars, other structures) split
         # real modules into narrow cells: drop them and rebuild the graph once
         used_l = {c[0] for c in cells} | {c[2] for c in cells}
@@ -726,7 +742,9 @@ class EdgeDetector:
         if cells and (len(used_l) < len(l_sorted) or len(used_s) < len(s_sorted)):
             kl, ks = sorted(used_l), sorted(used_s)
             l_sorted, s_sorted, s_ext, s_w = l_sorted[kl], s_sorted[ks], s_ext[ks], s_w[ks]
-            graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist)
+            if l_ext is not None:
+                l_ext, l_w = l_ext[kl], l_w[kl]
+            graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w)
         rc, comp = eg.logical_coordinates(cells)
         if p.module_size_m is not None and quads:
             quads = module_corners_from_cells(cells, quads, p.module_size_m, p.frame_width_m, p.module_gap_m)

@@ -538,6 +538,45 @@ def support_extents(lines: np.ndarray, extents: np.ndarray, supported: np.ndarra
     return out
 
 
+def support_runs(lines: np.ndarray, supported: np.ndarray, max_gap_px: float,
+                 min_length_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split infinite lines into the segments where edge pixels support them.
+
+    Each line is sampled at 1 px across the image; supported samples separated by gaps
+    <= max_gap_px form a run; runs shorter than min_length_px are dropped. A long line through
+    two benches that are not collinear (terrain, per-bench mounting) becomes one segment per
+    bench, which are then refitted separately.
+
+    Returns
+    -------
+    parent : (K,) index of the line each run belongs to
+    extents : (K, 2, 2) run end points [px]
+    support : (K,) number of supported samples of each run
+    """
+    h, w = supported.shape
+    parent, ext, sup = [], [], []
+    p0s, p1s, ok = border_points(lines, w, h)
+    for i in np.flatnonzero(ok):
+        p0, p1 = p0s[i], p1s[i]
+        n = int(np.ceil(np.linalg.norm(p1 - p0))) + 1
+        t = np.linspace(0.0, 1.0, n)
+        pts = p0[None] + t[:, None] * (p1 - p0)[None]
+        u = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
+        v = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
+        idx = np.flatnonzero(supported[v, u])
+        if len(idx) == 0:
+            continue
+        breaks = np.flatnonzero(np.diff(idx) > max_gap_px)
+        starts = np.concatenate([[0], breaks + 1])
+        ends = np.concatenate([breaks, [len(idx) - 1]])
+        for a, b in zip(starts, ends):
+            if idx[b] - idx[a] + 1 >= min_length_px:
+                parent.append(i)
+                ext.append([pts[idx[a]], pts[idx[b]]])
+                sup.append(b - a + 1)
+    return (np.asarray(parent, int), np.asarray(ext, float).reshape(-1, 2, 2), np.asarray(sup, float))
+
+
 def intersect(l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
     """Homogeneous intersections of line arrays (broadcast) -> (..., 2) points (inf if parallel)."""
     x = np.cross(l1, l2)
@@ -559,7 +598,8 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
                      near_px: float, min_support: float, margin_px: float = 1.0,
                      max_rounds: int = 4, short_extents: np.ndarray | None = None,
                      extent_margin_px: float = 8.0, short_weights: np.ndarray | None = None,
-                     min_separation_px: float = 3.0) -> LineGraph:
+                     min_separation_px: float = 3.0, long_extents: np.ndarray | None = None,
+                     long_weights: np.ndarray | None = None) -> LineGraph:
     """Vertices at the long x short intersections, edges between consecutive supported ones.
 
     ``dist_px`` is the distance transform of the edge map (distance to the nearest edge pixel).
@@ -599,6 +639,11 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
         te = ext[..., 0] * (-short_lines[:, None, 1]) + ext[..., 1] * short_lines[:, None, 0]  # (B, 2)
         lo, hi = te.min(axis=1) - extent_margin_px, te.max(axis=1) + extent_margin_px
         alive &= (t_short >= lo[None, :]) & (t_short <= hi[None, :])
+    if long_extents is not None:
+        ext = np.asarray(long_extents, float).reshape(-1, 2, 2)
+        te = ext[..., 0] * (-long_lines[:, None, 1]) + ext[..., 1] * long_lines[:, None, 0]  # (A, 2)
+        lo, hi = te.min(axis=1) - extent_margin_px, te.max(axis=1) + extent_margin_px
+        alive &= (t_long >= lo[:, None]) & (t_long <= hi[:, None])
     if short_weights is not None and min_separation_px > 0:
         wts = np.asarray(short_weights, float)
         for i in range(la):
@@ -607,6 +652,14 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
             for j0, j1 in zip(js[:-1], js[1:]):
                 if alive[i, j0] and alive[i, j1] and abs(t_long[i, j1] - t_long[i, j0]) < min_separation_px:
                     alive[i, j0 if wts[j0] < wts[j1] else j1] = False
+    if long_weights is not None and min_separation_px > 0:
+        wtl = np.asarray(long_weights, float)
+        for j in range(lb):
+            is_ = np.flatnonzero(alive[:, j])
+            is_ = is_[np.argsort(t_short[is_, j])]
+            for i0, i1 in zip(is_[:-1], is_[1:]):
+                if alive[i0, j] and alive[i1, j] and abs(t_short[i1, j] - t_short[i0, j]) < min_separation_px:
+                    alive[i0 if wtl[i0] < wtl[i1] else i1, j] = False
     ok_px = dist_px <= near_px
 
     def line_profile(line: np.ndarray):
