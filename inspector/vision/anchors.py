@@ -245,11 +245,13 @@ def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = A
     for gi, items in found.items():
         # merge per-line gaps whose intervals (facing edge to facing edge) overlap
         along = s.lines[s.rows[gi][0]].direction
+        ref_o = _group_ref(s, gi, along)
         spans = []
         for li, a, b, sc in items:
             fa = _facing(np.asarray(s.detections[s.lines[li].members[a]].corners_px, float), along, True)
             fb = _facing(np.asarray(s.detections[s.lines[li].members[b]].corners_px, float), along, False)
-            spans.append((float(np.mean(fa @ along)), float(np.mean(fb @ along)), fa, fb))
+            t0, t1 = _col_span(s, li, a, b, along, ref_o)
+            spans.append((t0, t1, fa, fb))
         order = np.argsort([sp[0] for sp in spans])
         clusters: list[list[int]] = []
         for k in order:
@@ -258,7 +260,7 @@ def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = A
             else:
                 clusters.append([int(k)])
         for cl in clusters:
-            if _contradicted(s, gi, [items[k][0] for k in cl], spans[cl[0]][0], spans[cl[0]][1], along):
+            if _contradicted(s, gi, [items[k][0] for k in cl], spans[cl[0]][0], spans[cl[0]][1], along, ref_o):
                 continue
             # a "wide" pair (a gap next to a missed module) locates the gap badly: use the
             # narrow pairs of the cluster when there are any
@@ -296,9 +298,37 @@ def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = A
     return out
 
 
-def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: float, along: np.ndarray) -> bool:
+def _group_ref(s: Structure, gi: int, along: np.ndarray) -> float:
+    """Reference across-line coordinate of a row group (mean of its module centres) [px]."""
+    nrm = np.array([-along[1], along[0]])
+    idx = [m for li in s.rows[gi] for m in s.lines[li].members]
+    return float(np.mean(np.array([s.detections[m].center_px for m in idx], float) @ nrm))
+
+
+def _col_span(s: Structure, li: int, a: int, b: int, along: np.ndarray, ref_o: float) -> tuple[float, float]:
+    """Along-line interval between modules a and b of line li in column coordinates [px].
+
+    The facing edges are slid along the modules' own height direction to the row group's
+    reference height `ref_o`, so that the same column boundary of different lines gets the same
+    coordinate also where an oblique view slants the columns.
+    """
+    ln = s.lines[li]
+    ca = np.asarray(s.detections[ln.members[a]].corners_px, float)
+    cb = np.asarray(s.detections[ln.members[b]].corners_px, float)
+    nrm = np.array([-along[1], along[0]])
+    hv = 0.5 * (_down_vector(ca, along) + _down_vector(cb, along))
+    dn = float(hv @ nrm)
+    slant = float(hv @ along) / dn if abs(dn) > 1e-6 else 0.0
+    fa, fb = _facing(ca, along, True), _facing(cb, along, False)
+    ta = float(np.mean(fa @ along - slant * (fa @ nrm - ref_o)))
+    tb = float(np.mean(fb @ along - slant * (fb @ nrm - ref_o)))
+    return ta, tb
+
+
+def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: float, along: np.ndarray,
+                  ref_o: float) -> bool:
     """True when another line of the row group shows a plain joint across [t0, t1]
-    (a bench gap runs through every line of the bench)."""
+    (a bench gap runs through every line of the bench; column coordinates, `_col_span`)."""
     for li in s.rows[gi]:
         if li in lines_seen:
             continue
@@ -306,9 +336,7 @@ def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: f
         for sp in ln.spacings:
             if sp.kind != "joint":
                 continue
-            fa = _facing(np.asarray(s.detections[ln.members[sp.i]].corners_px, float), along, True)
-            fb = _facing(np.asarray(s.detections[ln.members[sp.i + 1]].corners_px, float), along, False)
-            a, b = float(np.mean(fa @ along)), float(np.mean(fb @ along))
+            a, b = _col_span(s, li, sp.i, sp.i + 1, along, ref_o)
             if min(b, t1) - max(a, t0) > -0.5 * max(abs(t1 - t0), 1.0) and a < t1 and b > t0:
                 return True
     return False

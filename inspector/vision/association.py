@@ -86,7 +86,7 @@ class GapPoint:
 
 @dataclass(frozen=True, slots=True)
 class FrameAnchors:
-    gaps: tuple[GapPoint, ...]
+    gaps: tuple[GapPoint, ...]  # inspected row first, then neighbouring rows' (their own row label)
     bench_end: bool  # a row end of the inspected row is in view and confirmed
     raw: Anchors | None = None
 
@@ -429,6 +429,8 @@ class Associator:
             kind = "corner" if used and all(d.logical_rc is not None for d in used) else "center"
         ids, img, wld = self._points(assoc, kind)
         gaps = self._gap_points(s, group_i, anchors, k_of)
+        if group_i is not None and any(g.row_group != group_i for g in anchors.gaps):
+            gaps += self._other_row_gaps(s, group_i, anchors, k_of, predicted_pose)
         t4 = time.perf_counter()
         timings = {"structure": (t1 - t0) * 1e3, "anchors": (t2 - t1) * 1e3, "tracking": (t3 - t2) * 1e3,
                    "association": (t4 - t3) * 1e3}
@@ -509,6 +511,58 @@ class Associator:
             img.append(s.detections[m].center_px)
             wld.append(self.plant.centers_m[mi])
         return pnp_residual_px(self.cam, np.array(img, float), np.array(wld, float))
+
+    def _frame_pose(self, s: Structure, k_of: dict) -> Pose | None:
+        """SQPnP pose of this frame from the associated module centres (None if < 6 or poor)."""
+        import cv2
+
+        img = np.array([s.detections[m].center_px for m in k_of], float)
+        wld = np.array([self.plant.centers_m[self.chain.module_index(l, k)] for l, k in k_of.values()], float)
+        if len(img) < 6:
+            return None
+        w, i = wld.reshape(-1, 1, 3), img.reshape(-1, 1, 2)
+        ok, rvec, tvec = cv2.solvePnP(w, i, self.cam.k, self.cam.dist_array, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(w, i, self.cam.k, self.cam.dist_array, rvec, tvec)
+        proj, _ = cv2.projectPoints(w, rvec, tvec, self.cam.k, self.cam.dist_array)
+        if np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))) > 0.1 * float(np.median(s.extents_px[:, 0])):
+            return None
+        return Pose.from_opencv(rvec, tvec)
+
+    def _other_row_gaps(self, s: Structure, gi: int, anchors: Anchors, k_of: dict,
+                        pose: Pose | None) -> list[GapPoint]:
+        """Confirmed gaps of the neighbouring rows in view, labelled by the model.
+
+        The gap itself is found visually (anchors); its label is the model bench gap of another
+        row whose projection is nearest, with the pose of this frame's inspected-row
+        correspondences (else the predicted pose, only when already initialised). A label needs
+        the nearest projection within 0.5 module pitches and the second nearest 2x farther.
+        Neighbouring rows are never associated module by module (their ids stay None).
+        """
+        fp = self._frame_pose(s, k_of) if k_of else None
+        if fp is None:
+            fp = pose if self.initialised else None
+        if fp is None:
+            return []
+        model = [g for g in self.plant.bench_gaps() if g.row != self.row]
+        if not model:
+            return []
+        uv, depth = project_points(self.cam, fp, np.array([g.center_m for g in model]))
+        out = []
+        for g in anchors.gaps:
+            if g.row_group == gi:
+                continue
+            li, a, b = g.pairs[0]
+            w = float(np.median(s.extents_px[[s.lines[li].members[a], s.lines[li].members[b]], 0]))
+            d = np.linalg.norm(uv - np.asarray(g.point_px), axis=1)
+            d[depth <= 0] = np.inf
+            o = np.argsort(d)
+            if not np.isfinite(d[o[0]]) or d[o[0]] > 0.5 * w or (len(d) > 1 and d[o[1]] < 2.0 * d[o[0]]):
+                continue
+            mg = model[int(o[0])]
+            out.append(GapPoint(g.point_px[0], g.point_px[1], mg.row, mg.bench_a, mg.bench_b))
+        return out
 
     def _gap_points(self, s: Structure, gi: int | None, anchors: Anchors, k_of: dict) -> list[GapPoint]:
         out = []
