@@ -44,6 +44,8 @@ _CHUNK_COLS = 6
 _BASE_TEXEL_M = 0.004
 _N_LEVELS = 6
 _NOISE_PAD = 64
+_REMAP_BAND_ROWS = 16  # cv2.remap in bands of rows: the source rows stream through the cache (~2x faster, same pixels)
+_BENCH_BAND_PX = 48  # bench warps in bands this thick, each clipped to the quad
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,6 +127,10 @@ class Renderer:
         self._ground_levels = [tile]
         for _ in range(4):
             self._ground_levels.append(cv2.pyrDown(self._ground_levels[-1], borderType=cv2.BORDER_WRAP))
+        # the levels grown by one wrapped row and column: a bilinear lookup at wrapped coordinates
+        # in [0, size) then never leaves the image (OpenCV's fast in-image path, same values as
+        # BORDER_WRAP)
+        self._ground_padded = [cv2.copyMakeBorder(t, 0, 1, 0, 1, cv2.BORDER_WRAP) for t in self._ground_levels]
         s = world.lighting.sun
         self._shadow_factor = world.lighting.ambient / max(gz, 1e-6) if s[2] > 0.02 else 1.0
         # the mean front normal (for the specular direction)
@@ -137,7 +143,11 @@ class Renderer:
         rng = np.random.default_rng([self.seed, 0x401E])
         h, w = cam.height, cam.width
         noise = rng.normal(128.0, noise_sigma, (h + _NOISE_PAD, w + _NOISE_PAD, 3))
-        self._noise = np.clip(np.round(noise), 0, 255).astype(np.uint8)
+        noise = np.clip(np.round(noise), 0, 255).astype(np.int16) - 128
+        # saturate(img + n - 128) == saturate(saturate(img + max(n - 128, 0)) - max(128 - n, 0)):
+        # two cheap saturating uint8 ops instead of one addWeighted, bit-identical
+        self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
+        self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
         self._noise_sigma = noise_sigma
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         r2 = ((xx - cam.cx) / (0.5 * w)) ** 2 + ((yy - cam.cy) / (0.5 * w)) ** 2
@@ -290,12 +300,21 @@ class Renderer:
         order = idx[np.argsort(-d, kind="stable")]
         return [int(i) for i in order], px
 
-    def _bench_mask(self, pose: Pose, order: list[int], quads_px: np.ndarray) -> np.ndarray:
-        """(canvas H, W) uint16: bench serial of the nearest bench at each canvas pixel (0 = none)."""
-        mask = np.zeros((self._ch, self._cw), np.uint16)
+    def _bench_mask(self, pose: Pose, order: list[int], quads_px: np.ndarray,
+                    box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """(canvas H, W) uint16: bench serial of the nearest bench at each canvas pixel (0 = none).
+
+        With `box` = (x0, y0, x1, y1) only that part of the canvas, (y1 - y0, x1 - x0).
+        """
+        x0, y0, x1, y1 = (0, 0, self._cw, self._ch) if box is None else box
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint16)
         for ci in order:
-            cv2.fillConvexPoly(mask, np.round(quads_px[ci] * 16).astype(np.int32), int(self._chunks[ci].serial),
-                               lineType=cv2.LINE_8, shift=4)
+            q = quads_px[ci]
+            if box is not None and (q[:, 0].max() < x0 - 1 or q[:, 0].min() > x1 or q[:, 1].max() < y0 - 1
+                                    or q[:, 1].min() > y1):
+                continue
+            pts = (np.round(q * 16).astype(np.int32) - (16 * x0, 16 * y0)).astype(np.int32)
+            cv2.fillConvexPoly(mask, pts, int(self._chunks[ci].serial), lineType=cv2.LINE_8, shift=4)
         return mask
 
     # ------------------------------------------------------------------ drawing
@@ -328,9 +347,11 @@ class Renderer:
         myc = (hh[1, 0] * gu + hh[1, 1] * gv + hh[1, 2]) / w
         size = (self._gw, self._gh)
         th, tw = tex.shape[:2]
-        mx = np.mod(cv2.resize(mxc, size, interpolation=cv2.INTER_LINEAR), np.float32(tw))
-        my = np.mod(cv2.resize(myc, size, interpolation=cv2.INTER_LINEAR), np.float32(th))
-        half = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        mx = cv2.resize(mxc, size, interpolation=cv2.INTER_LINEAR)
+        my = cv2.resize(myc, size, interpolation=cv2.INTER_LINEAR)
+        _wrap_inplace(mx, tw)
+        _wrap_inplace(my, th)
+        half = remap_banded(self._ground_padded[level], mx, my, cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
         # shadows of the benches on the ground (projected along the sun)
         s = light.sun
         if s[2] > 0.02 and self._shadow_factor < 0.999:
@@ -385,12 +406,25 @@ class Renderer:
             origin = ch.origin_m + ch.e_s * b_s + ch.e_t * b_t
             m = np.stack([r_cw @ (ch.e_s * a_s), r_cw @ (ch.e_t * a_t), r_cw @ (origin - c)], axis=1)
             h = self._kc @ m
-            h = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ h
-            roi = canvas[y0:y1, x0:x1]
-            cv2.warpPerspective(tex, h, (x1 - x0, y1 - y0), dst=roi, flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_TRANSPARENT)
+            # warp with a replicated border (OpenCV's fast path; BORDER_TRANSPARENT is several
+            # times slower) only in bands clipped to the quad, then copy in under the quad's
+            # rasterised outline (the same outline `_bench_mask` fills)
+            tile = np.empty((y1 - y0, x1 - x0) + canvas.shape[2:], canvas.dtype)
+            for bx0, by0, bx1, by1 in quad_bands(q, x0, y0, x1, y1, _BENCH_BAND_PX, 2.0):
+                hb = h.copy()
+                hb[0] -= bx0 * hb[2]
+                hb[1] -= by0 * hb[2]
+                cv2.warpPerspective(tex, hb, (bx1 - bx0, by1 - by0), dst=tile[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0],
+                                    flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            pts = (np.round(q * 16).astype(np.int32) - (16 * x0, 16 * y0)).astype(np.int32)
+            cv2.fillConvexPoly(mask, pts, 255, lineType=cv2.LINE_8, shift=4)
+            cv2.copyTo(tile, mask, canvas[y0:y1, x0:x1])
 
-    def _draw_glare(self, pose: Pose, canvas: np.ndarray, bench_mask: np.ndarray, strength: float) -> None:
+    def _draw_glare(self, pose: Pose, canvas: np.ndarray, bench_mask: np.ndarray | None, strength: float,
+                    order: list[int] | None = None, quads_px: np.ndarray | None = None) -> None:
+        """Add the sun glare on module pixels (`bench_mask`, or rasterised from `order` /
+        `quads_px` inside the glare's box only when None)."""
         light = self.world.lighting
         if strength <= 0 or light.sun[2] <= 0:
             return
@@ -417,7 +451,9 @@ class Renderer:
         ang2 = 2.0 * (1.0 - np.clip(cosang, -1, 1))  # ~ angle^2 for small angles
         blob = strength * (np.exp(-ang2 / (2 * sig * sig)) + 0.3 * np.exp(-ang2 / (2 * (3 * sig) ** 2)))
         blob = cv2.resize(np.clip(blob, 0, 255).astype(np.uint8), (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
-        on_modules = (bench_mask[y0:y1, x0:x1] > 0).astype(np.uint8)
+        roi_mask = (bench_mask[y0:y1, x0:x1] if bench_mask is not None
+                    else self._bench_mask(pose, order, quads_px, (x0, y0, x1, y1)))
+        on_modules = (roi_mask > 0).astype(np.uint8)
         roi = canvas[y0:y1, x0:x1]
         cv2.add(roi, cv2.merge([blob, blob, blob]), dst=roi, mask=on_modules)
 
@@ -464,12 +500,10 @@ class Renderer:
         self._draw_ground(pose, canvas)
         order, quads = self._visible_chunks(pose)
         self._draw_benches(pose, canvas, order, quads)
-        bench_mask = None
-        if truth or glare:
-            bench_mask = self._bench_mask(pose, order, quads)
+        bench_mask = self._bench_mask(pose, order, quads) if truth else None
         if glare:
-            self._draw_glare(pose, canvas, bench_mask, self.world.lighting.glare_strength)
-        img = cv2.remap(canvas, self._map1, self._map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            self._draw_glare(pose, canvas, bench_mask, self.world.lighting.glare_strength, order, quads)
+        img = remap_banded(canvas, self._map1, self._map2, cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
         bx, by = float(motion_blur_px[0]), float(motion_blur_px[1])
         if np.hypot(bx, by) >= 1.0:
             img = cv2.filter2D(img, -1, _line_kernel(bx, by), borderType=cv2.BORDER_REFLECT)
@@ -479,7 +513,8 @@ class Renderer:
             rng = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0xFFFFFFFFFFFF])
             ox, oy = rng.integers(0, _NOISE_PAD, 2)
             h, w = self.cam.height, self.cam.width
-            img = cv2.addWeighted(img, 1.0, self._noise[oy:oy + h, ox:ox + w], 1.0, -128.0)
+            cv2.add(img, self._noise_pos[oy:oy + h, ox:ox + w], dst=img)
+            cv2.subtract(img, self._noise_neg[oy:oy + h, ox:ox + w], dst=img)
         return img, ((order, quads, bench_mask) if truth else None)
 
     def _truth(self, pose: Pose, order: list[int], quads: np.ndarray, bench_mask: np.ndarray,
@@ -535,6 +570,90 @@ class Renderer:
             inst = cv2.remap(inst_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             rows = cv2.remap(row_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return RenderTruth(vis_idx, tuple(plant.ids[i] for i in vis_idx), corners_px, tuple(gaps), inst, rows)
+
+
+def _wrap_inplace(a: np.ndarray, period: int) -> None:
+    """a <- a mod period for a float32 array, in place (a - floor(a / period) * period)."""
+    t = np.multiply(a, np.float32(1.0 / period))
+    np.floor(t, out=t)
+    t *= np.float32(period)
+    np.subtract(a, t, out=a)
+
+
+def remap_banded(src: np.ndarray, map1: np.ndarray, map2: np.ndarray | None, interpolation: int,
+                 border_mode: int, dst: np.ndarray | None = None, band_rows: int = _REMAP_BAND_ROWS) -> np.ndarray:
+    """`cv2.remap` done in horizontal bands of `band_rows` output rows.
+
+    Pixel-identical to one `cv2.remap` call (each output pixel depends only on its own map
+    entry); the narrow bands keep the touched source rows in the cache, which on one core is
+    about twice as fast for a full-HD frame.
+    """
+    import cv2
+
+    h = map1.shape[0]
+    if dst is None:
+        dst = np.empty((h, map1.shape[1]) + src.shape[2:], src.dtype)
+    for y in range(0, h, band_rows):
+        y1 = min(y + band_rows, h)
+        cv2.remap(src, map1[y:y1], None if map2 is None else map2[y:y1], interpolation, dst=dst[y:y1],
+                  borderMode=border_mode)
+    return dst
+
+
+def quad_bands(quad_px: np.ndarray, x0: int, y0: int, x1: int, y1: int, band_px: int,
+               margin_px: float) -> list[tuple[int, int, int, int]]:
+    """Split the box [x0, x1) x [y0, y1) of a convex quad into bands clipped to the quad.
+
+    Bands are strips of rows when the box is wider than tall and strips of columns otherwise,
+    `band_px` thick; each band's extent across is the quad's extent over the band, grown by
+    `margin_px`. Together the bands cover every pixel within `margin_px` of the quad and far
+    fewer pixels outside it than the box.
+
+    Parameters
+    ----------
+    quad_px : (4, 2) convex quad [px]
+    x0, y0, x1, y1 : the clipped bounding box (exclusive ends) [px]
+    band_px : band thickness [px]
+    margin_px : growth of the quad in every direction [px]
+
+    Returns
+    -------
+    list of (bx0, by0, bx1, by1) boxes (exclusive ends) inside the given box
+    """
+    q = np.asarray(quad_px, float)
+    rows = (x1 - x0) >= (y1 - y0)
+    if not rows:  # work in transposed coordinates
+        q = q[:, ::-1]
+        x0, y0, x1, y1 = y0, x0, y1, x1
+    starts = np.arange(y0, y1, band_px)
+    ends = np.minimum(starts + band_px, y1)
+    lo = starts - margin_px
+    hi = ends - 1 + margin_px
+    pa, pb = q, np.roll(q, -1, axis=0)  # the 4 edges pa -> pb
+    dy = pb[:, 1] - pa[:, 1]
+    flat = np.abs(dy) < 1e-9
+    dys = np.where(flat, 1.0, dy)
+    ta = (lo[:, None] - pa[None, :, 1]) / dys[None, :]
+    tb = (hi[:, None] - pa[None, :, 1]) / dys[None, :]
+    tmin, tmax = np.minimum(ta, tb), np.maximum(ta, tb)
+    hit = (tmax >= 0.0) & (tmin <= 1.0)
+    t0, t1 = np.clip(tmin, 0.0, 1.0), np.clip(tmax, 0.0, 1.0)
+    in_slab = (pa[None, :, 1] >= lo[:, None]) & (pa[None, :, 1] <= hi[:, None])
+    hit = np.where(flat[None, :], in_slab, hit)
+    t0 = np.where(flat[None, :], 0.0, t0)
+    t1 = np.where(flat[None, :], 1.0, t1)
+    dx = (pb - pa)[None, :, 0]
+    xa, xb = pa[None, :, 0] + t0 * dx, pa[None, :, 0] + t1 * dx
+    xmin = np.where(hit, np.minimum(xa, xb), np.inf).min(axis=1)
+    xmax = np.where(hit, np.maximum(xa, xb), -np.inf).max(axis=1)
+    out = []
+    for k in np.flatnonzero(xmax >= xmin):
+        bx0 = max(int(np.floor(xmin[k] - margin_px)), x0)
+        bx1 = min(int(np.ceil(xmax[k] + margin_px)) + 1, x1)
+        if bx1 > bx0:
+            b = (bx0, int(starts[k]), bx1, int(ends[k]))
+            out.append(b if rows else (b[1], b[0], b[3], b[2]))
+    return out
 
 
 def _clip_halfplane(poly: list, a: float, b: float, c: float) -> list:
