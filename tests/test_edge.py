@@ -542,3 +542,17 @@ def test_clutter_and_empty_images_do_not_break_the_pipeline():
         assert res.detections.method == "edge" and res.detections.timings_ms["total"] > 0
         assert len(res.vertices_px) == len(res.vertex_rc) == len(res.vertex_component)
     assert len(det.analyze(noise).detections.modules) <= 3
+
+
+def test_single_line_border_points_agree_with_the_vectorised_ones():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        p, q = rng.uniform([-100, -100], [900, 550], (2, 2))
+        l = eg.line_through(p, q)
+        a, b, ok = eg.border_points(l[None], 800, 450)
+        one = eg.border_points_1(l, 800, 450)
+        assert (one is not None) == bool(ok[0])
+        if one is not None:
+            got = sorted(map(tuple, np.round(one, 9)))
+            want = sorted(map(tuple, np.round([a[0], b[0]], 9)))
+            assert np.allclose(got, want)

@@ -360,7 +360,8 @@ def dominant_normal_angle(ang: np.ndarray, mag: np.ndarray, prior_rad: float, to
     normal = (prior_rad + np.pi / 2) % np.pi
     if len(ang) == 0:
         return normal
-    hist, _ = np.histogram(ang, bins=180, range=(0.0, np.pi), weights=mag)
+    bins = np.minimum((ang * (180.0 / np.pi)).astype(np.int64), 179)
+    hist = np.bincount(bins, weights=mag, minlength=180).astype(float)
     hist = np.convolve(np.concatenate([hist[-3:], hist, hist[:3]]), np.ones(5) / 5, mode="same")[3:-3]
     centers = (np.arange(180) + 0.5) * np.pi / 180
     diff = np.abs((centers - normal + np.pi / 2) % np.pi - np.pi / 2)

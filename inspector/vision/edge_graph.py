@@ -158,10 +158,10 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
                 p0 = p0 - (p0 @ n_ + l[i, 2]) * n_ - band_px * d
                 p1 = p1 - (p1 @ n_ + l[i, 2]) * n_ + band_px * d
             else:
-                a, b, ok = border_points(l[i:i + 1], w, h)
-                if not ok[0]:
+                bp = border_points_1(l[i], w, h)
+                if bp is None:
                     break
-                p0, p1 = a[0], b[0]
+                p0, p1 = bp
             seg = p1 - p0
             n_s = int(np.ceil(np.linalg.norm(seg))) + 1
             t = np.linspace(0.0, 1.0, n_s)
@@ -172,7 +172,7 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
             inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
             u, v = u[inside], v[inside]
             hit = edge_map[v, u] > 0
-            key = np.unique(v[hit] * w + u[hit])
+            key = np.unique(v[hit] * w + u[hit])  # each edge pixel once
             sel = np.column_stack([key % w, key // w]).astype(float)
             sel = sel[np.abs(sel @ l[i, :2] + l[i, 2]) < band_px]
             if len(sel) < 5:
@@ -185,6 +185,35 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
             l[i] = [nrm[0], nrm[1], -float(nrm @ c)]
             count[i] = len(sel)
     return l, count
+
+
+def border_points_1(line, width: int, height: int):
+    """:func:`border_points` of one line (plain floats, fast): (p0, p1) arrays or None."""
+    a, b, c = float(line[0]), float(line[1]), float(line[2])
+    xmax, ymax = float(width - 1), float(height - 1)
+    pts = []
+    eps = 1e-6
+    if abs(b) > 1e-12:
+        for x in (0.0, xmax):
+            y = -(a * x + c) / b
+            if -eps <= y <= ymax + eps:
+                pts.append((x, y))
+    if abs(a) > 1e-12:
+        for y in (0.0, ymax):
+            x = -(b * y + c) / a
+            if -eps <= x <= xmax + eps:
+                pts.append((x, y))
+    if len(pts) < 2:
+        return None
+    best, pair = -1.0, None
+    for i in range(len(pts)):
+        for j in range(i + 1, len(pts)):
+            d = (pts[i][0] - pts[j][0]) ** 2 + (pts[i][1] - pts[j][1]) ** 2
+            if d > best:
+                best, pair = d, (pts[i], pts[j])
+    if best < 1e-18:
+        return None
+    return np.array(pair[0]), np.array(pair[1])
 
 
 def hausdorff_line_distance(lines: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -511,9 +540,11 @@ def support_extents(lines: np.ndarray, extents: np.ndarray, supported: np.ndarra
     """
     h, w = supported.shape
     out = np.asarray(extents, float).reshape(-1, 2, 2).copy()
-    p0s, p1s, ok = border_points(lines, w, h)
-    for i in np.flatnonzero(ok):
-        p0, p1 = p0s[i], p1s[i]
+    for i in range(len(lines)):
+        bp = border_points_1(lines[i], w, h)
+        if bp is None:
+            continue
+        p0, p1 = bp
         n = int(np.ceil(np.linalg.norm(p1 - p0))) + 1
         t = np.linspace(0.0, 1.0, n)
         pts = p0[None] + t[:, None] * (p1 - p0)[None]
@@ -555,9 +586,11 @@ def support_runs(lines: np.ndarray, supported: np.ndarray, max_gap_px: float,
     """
     h, w = supported.shape
     parent, ext, sup = [], [], []
-    p0s, p1s, ok = border_points(lines, w, h)
-    for i in np.flatnonzero(ok):
-        p0, p1 = p0s[i], p1s[i]
+    for i in range(len(lines)):
+        bp = border_points_1(lines[i], w, h)
+        if bp is None:
+            continue
+        p0, p1 = bp
         n = int(np.ceil(np.linalg.norm(p1 - p0))) + 1
         t = np.linspace(0.0, 1.0, n)
         pts = p0[None] + t[:, None] * (p1 - p0)[None]
@@ -664,11 +697,11 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
 
     def line_profile(line: np.ndarray):
         """Cumulative support along a whole line, sampled at 1 px of its parameter t."""
-        p0, p1, ok = border_points(line[None], w, h)
-        if not ok[0]:
+        bp = border_points_1(line, w, h)
+        if bp is None:
             return None
         d = np.array([-line[1], line[0]])
-        t0, t1 = sorted((float(p0[0] @ d), float(p1[0] @ d)))
+        t0, t1 = sorted((float(bp[0] @ d), float(bp[1] @ d)))
         ts = np.arange(np.floor(t0), np.ceil(t1) + 1.0)
         foot = -line[2] * line[:2]  # the point of the line closest to the origin
         q = foot[None] + ts[:, None] * d[None]
