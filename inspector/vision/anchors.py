@@ -114,10 +114,11 @@ def patch_histogram(gray: np.ndarray, centre_px: np.ndarray, along: np.ndarray, 
     roi = gray[y0:y1, x0:x1]
     mask = np.zeros(roi.shape, np.uint8)
     cv2.fillPoly(mask, [np.round(quad - [x0, y0]).astype(np.int32)], 255)
-    if mask.sum() == 0:
-        return None
     hist = cv2.calcHist([roi], [0], mask, [bins], [0, 256]).ravel()
-    return hist / max(hist.sum(), 1e-9)
+    total = float(hist.sum())  # = pixels under the mask (uint8 values all fall in [0, 256))
+    if total == 0:
+        return None
+    return hist / max(total, 1e-9)
 
 
 def hist_distance(h1: np.ndarray, h2: np.ndarray) -> float:
@@ -138,7 +139,11 @@ def _facing(corners: np.ndarray, along: np.ndarray, forward: bool) -> np.ndarray
 
 
 class _LinePatches:
-    """Transition patches of one line (helper of `detect_gaps` / `detect_bench_ends`)."""
+    """Transition patches of one line (helper of `detect_gaps` / `detect_bench_ends`).
+
+    Patch histograms are memoised: within a frame the gap scores, the joint and module
+    references and the bench-end checks share one `_LinePatches` per line (`_line_patches`).
+    """
 
     def __init__(self, s: Structure, li: int, gray: np.ndarray | None, p: AnchorParams) -> None:
         self.s, self.li, self.gray, self.p = s, li, gray, p
@@ -151,6 +156,8 @@ class _LinePatches:
         self._joint_ref: np.ndarray | None = None
         self._joint_spread = 0.0
         self._module_ref: np.ndarray | None = None
+        self._transitions: dict[tuple[int, int], np.ndarray | None] = {}
+        self._interiors: dict[int, np.ndarray | None] = {}
 
     def corners(self, k: int) -> np.ndarray:
         return np.asarray(self.s.detections[self.line.members[k]].corners_px, float)
@@ -158,6 +165,11 @@ class _LinePatches:
     def transition(self, a: int, b: int) -> np.ndarray | None:
         if self.gray is None:
             return None
+        if (a, b) not in self._transitions:
+            self._transitions[(a, b)] = self._transition(a, b)
+        return self._transitions[(a, b)]
+
+    def _transition(self, a: int, b: int) -> np.ndarray | None:
         fa = _facing(self.corners(a), self.along, True)
         fb = _facing(self.corners(b), self.along, False)
         c = 0.25 * (fa.sum(axis=0) + fb.sum(axis=0))
@@ -180,6 +192,11 @@ class _LinePatches:
         """Histogram of the central part of module k."""
         if self.gray is None:
             return None
+        if k not in self._interiors:
+            self._interiors[k] = self._interior(k)
+        return self._interiors[k]
+
+    def _interior(self, k: int) -> np.ndarray | None:
         c = self.corners(k).mean(axis=0)
         return patch_histogram(self.gray, c, self.along, 0.3 * self.w, 0.5 * self.p.patch_height * self.h,
                                self.p.hist_bins)
@@ -216,20 +233,33 @@ class _LinePatches:
         return self._module_ref
 
 
+def _line_patches(cache: dict | None, s: Structure, li: int, gray: np.ndarray | None,
+                  p: AnchorParams) -> _LinePatches:
+    """The frame's `_LinePatches` of line li (one per line and frame when `cache` is a dict)."""
+    if cache is None:
+        return _LinePatches(s, li, gray, p)
+    lp = cache.get(li)
+    if lp is None:
+        lp = cache[li] = _LinePatches(s, li, gray, p)
+    return lp
+
+
 # --------------------------------------------------------------------------- gaps
 
 
-def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = AnchorParams()) -> list[GapAnchor]:
+def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = AnchorParams(),
+                _patches: dict | None = None) -> list[GapAnchor]:
     """Bench gaps confirmed by transition-patch histograms, merged over the lines of each row group.
 
     Without an image only the paper's spacing candidates (not the "wide" ones) are returned,
-    with score inf.
+    with score inf. `_patches` (internal): the frame's per-line patch cache.
     """
     gray = None if image is None else _gray(image)
+    patches = {} if _patches is None else _patches
     found: dict[int, list[tuple[int, int, int, float]]] = {}
     li_group = {li: gi for gi, g in enumerate(s.rows) for li in g}
     for cand in s.gap_candidates:
-        lp = _LinePatches(s, cand.line, gray, params)
+        lp = _line_patches(patches, s, cand.line, gray, params)
         if gray is None:
             if cand.wide:
                 continue
@@ -266,7 +296,8 @@ def detect_gaps(s: Structure, image: np.ndarray | None, params: AnchorParams = A
             # narrow pairs of the cluster when there are any
             narrow = [k for k in cl if not wide_of.get((items[k][0], items[k][1]), False)]
             use = sorted(narrow or cl, key=lambda k: s.lines[items[k][0]].offset_px)
-            shifts = [0.0 if narrow else _locate_in_wide(s, items[k][0], items[k][1], items[k][2], along, gray, params)
+            shifts = [0.0 if narrow else _locate_in_wide(s, items[k][0], items[k][1], items[k][2], along, gray, params,
+                                                         patches)
                       for k in use]
             shift = along * float(np.mean(shifts))
             offs = [s.lines[j].offset_px for j in s.rows[gi]]
@@ -325,6 +356,37 @@ def _col_span(s: Structure, li: int, a: int, b: int, along: np.ndarray, ref_o: f
     return ta, tb
 
 
+def gap_seen_across(s: Structure, gap: GapAnchor) -> bool:
+    """True when every line of the gap's row group shows modules on both sides of the gap.
+
+    A line where the pair itself was missed (a dropped detection) still counts when it has
+    modules before and after the gap span (column coordinates, `_col_span`); a line cut by the
+    image border before the gap does not: the gap is then not fully seen.
+    """
+    gi = gap.row_group
+    li0, a0, b0 = gap.pairs[0]
+    along = s.lines[s.rows[gi][0]].direction
+    ref_o = _group_ref(s, gi, along)
+    t0, t1 = _col_span(s, li0, a0, b0, along, ref_o)
+    seen = {li for li, _, _ in gap.pairs}
+    nrm = np.array([-along[1], along[0]])
+    for li in s.rows[gi]:
+        if li in seen:
+            continue
+        ts = []
+        for m in s.lines[li].members:
+            c = np.asarray(s.detections[m].corners_px, float)
+            hv = _down_vector(c, along)
+            dn = float(hv @ nrm)
+            slant = float(hv @ along) / dn if abs(dn) > 1e-6 else 0.0
+            ctr = c.mean(axis=0)
+            ts.append(float(ctr @ along - slant * (ctr @ nrm - ref_o)))
+        ts = np.asarray(ts)
+        if not ((ts < t0).any() and (ts > t1).any()):
+            return False
+    return True
+
+
 def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: float, along: np.ndarray,
                   ref_o: float) -> bool:
     """True when another line of the row group shows a plain joint across [t0, t1]
@@ -343,7 +405,7 @@ def _contradicted(s: Structure, gi: int, lines_seen: list[int], t0: float, t1: f
 
 
 def _locate_in_wide(s: Structure, li: int, a: int, b: int, along: np.ndarray, gray: np.ndarray | None,
-                    params: AnchorParams) -> float:
+                    params: AnchorParams, patches: dict | None = None) -> float:
     """Along-line shift [px] of the gap centre from the middle of a wide spacing a -> b.
 
     A wide spacing is either a bench gap wider than a module (the gap fills the span: shift 0)
@@ -353,7 +415,7 @@ def _locate_in_wide(s: Structure, li: int, a: int, b: int, along: np.ndarray, gr
     """
     if gray is None:
         return 0.0
-    lp = _LinePatches(s, li, gray, params)
+    lp = _line_patches(patches, s, li, gray, params)
     fa = _facing(lp.corners(a), along, True).mean(axis=0)
     fb = _facing(lp.corners(b), along, False).mean(axis=0)
     span = float((fb - fa) @ along)
@@ -418,9 +480,10 @@ def _same_column(s: Structure, ends: list[tuple[int, int]], along: np.ndarray, t
 
 
 def detect_bench_ends(s: Structure, image: np.ndarray | None, width: int, height: int,
-                      params: AnchorParams = AnchorParams()) -> list[BenchEndAnchor]:
+                      params: AnchorParams = AnchorParams(), _patches: dict | None = None) -> list[BenchEndAnchor]:
     """Row-group ends with nothing beyond them (see the module docstring)."""
     gray = None if image is None else _gray(image)
+    patches = {} if _patches is None else _patches
     raw_c = np.array([d.center_px for d in s.raw], float).reshape(-1, 2)
     out = []
     for gi, group in enumerate(s.rows):
@@ -442,7 +505,7 @@ def detect_bench_ends(s: Structure, image: np.ndarray | None, width: int, height
             score = float("inf")
             pts = []
             for li, k in ends:
-                lp = _LinePatches(s, li, gray, params)
+                lp = _line_patches(patches, s, li, gray, params)
                 c = np.asarray(s.detections[s.lines[li].members[k]].corners_px, float)
                 outer = _facing(c, along, side == "end")
                 edge_mid = outer.mean(axis=0)
@@ -481,5 +544,8 @@ def detect_bench_ends(s: Structure, image: np.ndarray | None, width: int, height
 
 def detect_anchors(s: Structure, image: np.ndarray | None, width: int, height: int,
                    params: AnchorParams = AnchorParams()) -> Anchors:
-    """Bench gaps and bench ends of one frame."""
-    return Anchors(tuple(detect_gaps(s, image, params)), tuple(detect_bench_ends(s, image, width, height, params)))
+    """Bench gaps and bench ends of one frame (one grey conversion, histograms shared)."""
+    gray = None if image is None else _gray(image)
+    patches: dict = {}
+    return Anchors(tuple(detect_gaps(s, gray, params, patches)),
+                   tuple(detect_bench_ends(s, gray, width, height, params, patches)))
