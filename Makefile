@@ -17,7 +17,7 @@ venv: $(STAMP)
 # The PPA1 mission on the embedded simulator with the live dashboard; the edge method flies it
 # until weights/manifest.toml lists the trained U-Net (then the mission's own detector).
 demo: $(STAMP)
-	$(VENV)/bin/inspector sim missions/ppa1.toml $(if $(wildcard weights/manifest.toml),,--detector edge)
+	$(VENV)/bin/inspector sim missions/ppa1.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q

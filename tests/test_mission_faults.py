@@ -21,7 +21,7 @@ CASES = {
     "link_loss_3s": ("link_loss:3@3", ("no telemetry",), None),
     "camera_stall_2s": ("camera_stall:2@3", ("camera stalled",), None),
     "vision_loss": ("vision_loss:8@3", ("vision pose lost", "continuing the row on GNSS"), None),
-    "app_stall_1s": ("app_stall:1@3", ("FAULT app_stall", "stalled"), None),
+    "app_stall_1s": ("app_stall:1@3", ("FAULT app_stall", "event loop stalled"), None),
     "gust_8m_s": ("gust:8@3", ("FAULT gust",), None),
     "low_battery": ("battery_low@3", ("battery",), "rtl"),
 }

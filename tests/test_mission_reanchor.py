@@ -84,3 +84,19 @@ def test_initialised_associator_is_not_reseeded(world):
     before = dict(assoc.track_k)
     assert seed_association_from_pose(assoc, a, _shifted(pose, 3.0 * plant.row_axis(1))) == 0
     assert assoc.track_k == before
+
+
+def test_dead_reckoning_integrates_velocity_not_position():
+    from inspector.estimation.localizer import TelemetrySample
+    from inspector.mission.inspection import TelemetryHistory
+
+    h = TelemetryHistory()
+    for i in range(201):  # 4 s at 50 Hz: north 0.8 m/s, then east 0.5 m/s; positions jump by 5 m halfway
+        t = 100.0 + 0.02 * i
+        vn, ve = (0.8, 0.0) if t < 102.0 else (0.0, 0.5)
+        lat = 50.0 + (5e-5 if t >= 101.0 else 0.0)
+        h.add(TelemetrySample(t, lat, 14.0, 300.0, vn, ve, 0.1, 0, 0, 0, 0, -30, 0))
+    d = h.displacement_enu_m(100.5, 103.5)
+    assert d is not None
+    np.testing.assert_allclose(d, [0.5 * 1.5, 0.8 * 1.5, -0.1 * 3.0], atol=0.02)
+    assert h.displacement_enu_m(90.0, 101.0) is None  # the history does not reach back that far

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from inspector.errors import PlanningError
     from inspector.frames import OpenCvSource
     from inspector.mission.controller import MissionRun, execute
-    from inspector.mission.inspection import build_detector
+    from inspector.mission.inspection import mission_detector
     from inspector.mission.planner import planner_from_mission
     from inspector.plant import load_plant
     from inspector.runfolder import new_run_dir
@@ -53,8 +53,9 @@ def run(args: argparse.Namespace) -> int:
     plan = planner_from_mission(cfg, plant).plan(cfg.mission.time)
     if not plan.ok:
         raise PlanningError(plan.refusal_message())
-    method = args.detector or cfg.detector.method
-    detector = build_detector(cfg, method, cam, plant)
+    detector, method, note = mission_detector(cfg, args.detector, cam, plant)
+    if note:
+        log.warning(note)
     run_dir = new_run_dir(cfg.output.runs_dir, cfg.name, args.out)
     states = None
     if args.camera == "sim":
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
             return world.offset.apply(p)
 
     mr = MissionRun(cfg, plant, plan, cam, detector, method, camera, run_dir, headless=args.headless,
-                    truth_probe=truth_probe, record_frames=not args.no_frames)
+                    truth_probe=truth_probe, record_frames=not args.no_frames, notes=[note] if note else [])
     try:
         result, s = asyncio.run(execute(mr, args.connect, "sim" if args.camera == "sim" else "real"))
     except KeyboardInterrupt:

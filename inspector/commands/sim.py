@@ -39,7 +39,7 @@ def preflight(args: argparse.Namespace):
 
     from inspector.config import load_mission
     from inspector.errors import PlanningError
-    from inspector.mission.inspection import build_detector
+    from inspector.mission.inspection import mission_detector
     from inspector.mission.planner import planner_from_mission
     from inspector.plant import load_plant
     from sitl.compose import make_world, parse_mission_fault
@@ -56,11 +56,12 @@ def preflight(args: argparse.Namespace):
         raise PlanningError(plan.refusal_message())
     if not plan.rows:
         raise PlanningError(f"{args.mission}: the plan has no rows to fly")
-    method = args.detector or cfg.detector.method
-    detector = build_detector(cfg, method, cam, model)
+    detector, method, note = mission_detector(cfg, args.detector, cam, model)
+    if note:
+        log.warning(note)
     home_model = np.asarray(plan.home_m, float)
     home_true = world.offset.r_model_from_true.T @ (home_model - world.offset.t_model_from_true_m)
-    return cfg, world, model, cam, plan, method, detector, faults, home_true
+    return cfg, world, model, cam, plan, method, detector, faults, home_true, note
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from inspector.runfolder import new_run_dir
     from sitl.compose import SimSession
 
-    cfg, world, model, cam, plan, method, detector, faults, home_true = preflight(args)
+    cfg, world, model, cam, plan, method, detector, faults, home_true, note = preflight(args)
     run_dir = new_run_dir(cfg.output.runs_dir, cfg.name, args.out)
     (run_dir / "truth").mkdir(exist_ok=True)
     world.save_offset(run_dir / "truth" / "offset.json")
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         save_plant(world.truth, run_dir / "truth" / "plant_truth.geojson")
         mr = MissionRun(cfg, model, plan, cam, detector, method, session.camera, run_dir, headless=args.headless,
                         truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
-                        faults=[f.spec for f in faults])
+                        faults=[f.spec for f in faults], notes=[note] if note else [])
         try:
             result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
         except KeyboardInterrupt:

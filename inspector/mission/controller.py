@@ -27,6 +27,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,11 @@ class ControllerParams:
     offset_relock_n : this many consecutive rejected vision offsets re-lock the offset [-]
     max_offset_m : a vision offset (model - GNSS camera position) larger than this is implausible
         (model error + GNSS error budget; a neighbouring row is a row pitch away) and ignored [m]
+    offboard_loss_hold : before take-off set COM_OBL_RC_ACT = 5, so that PX4 holds (instead of
+        descending in POSCTL without RC) when the offboard setpoints stop (link loss, app stall)
+    offboard_reentries : times the controller re-enters offboard after the autopilot switched to
+        HOLD while the mission was running (the link and GNSS being fine again) [-]
+    mode_change_s : the autopilot must report a mode other than OFFBOARD this long [s]
     """
 
     connect_timeout_s: float = 30.0
@@ -81,6 +87,12 @@ class ControllerParams:
     gnss_loss_land_s: float = 5.0
     offset_relock_n: int = 6
     max_offset_m: float = 6.0
+    offboard_loss_hold: bool = True
+    offboard_reentries: int = 3
+    mode_change_s: float = 1.0
+
+
+OFFBOARD_PHASES = ("transit", "anchor", "inspect", "row")
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,6 +202,7 @@ class MissionController:
         self._stall_until = 0.0
         self._implausible = 0
         pipeline.max_offset_m = params.max_offset_m
+        pipeline.tel_history = self.tel_hist
 
     # ------------------------------------------------------------------ helpers
     def now(self) -> float:
@@ -414,7 +427,16 @@ class MissionController:
 
     async def _safety_loop(self) -> None:
         last_reason = ""
+        last_tick = time.monotonic()
         while not self._stop.is_set():
+            tick = time.monotonic()
+            if tick - last_tick > max(self.sp.loop_stall_s, 0.1 + 0.3):
+                # the event loop itself was blocked (every loop at once, so no watchdog saw another
+                # loop age): no setpoints went out meanwhile, the vehicle held the last one
+                self._stall_until = tick + 1.0
+                self.event(f"event loop stalled for {tick - last_tick:.2f} s (setpoints paused; the vehicle held "
+                           f"the last one): holding 1 s", logging.WARNING)
+            last_tick = tick
             L = self.vehicle.latest
             vs = None
             if self.home_model_m is not None and not math.isnan(L.lat_deg):
@@ -435,14 +457,15 @@ class MissionController:
                 sh.gnss_lost_since = None
                 self.event("GNSS back")
             sh.decision_action, sh.decision_reason = dec.action, dec.reason
-            if dec.reason != last_reason and dec.reason:
+            key = (dec.action, re.sub(r"[0-9.]+", "#", dec.reason))  # the reasons carry durations
+            if key != last_reason and dec.reason:
                 self.event(f"safety: {dec.action.value}: {dec.reason}",
                            logging.WARNING if dec.action != Action.CONTINUE else logging.INFO)
-            last_reason = dec.reason
+            last_reason = key
             if dec.action in (Action.RTL, Action.LAND) and sh.abort is None and sh.phase not in ("preflight", "landing"):
                 self._abort(dec.action.value, dec.reason)
             if sh.phase == "inspect":
-                if dec.action == Action.HOLD or sh.gnss_lost_since is not None:
+                if dec.action == Action.HOLD or sh.gnss_lost_since is not None or time.monotonic() < self._stall_until:
                     sh.mode = "hold"
                 elif dec.action == Action.GNSS_ONLY:
                     if sh.mode != "gnss_only":
@@ -452,6 +475,44 @@ class MissionController:
                     sh.mode = "vision"
             self._snapshot()
             await asyncio.sleep(0.1)
+
+    async def _offboard_watch(self) -> None:
+        """The autopilot may leave offboard on its own (offboard loss after a link loss or an app
+        stall, a failsafe, the pilot). HOLD with the link and GNSS fine: re-enter offboard (at most
+        `offboard_reentries` times); any other mode: the mission ends, the autopilot's action stands."""
+        since = None
+        reentries = 0
+        while not self._stop.is_set():
+            await asyncio.sleep(0.1)
+            v, sh = self.vehicle, self.sh
+            L = v.latest
+            if not v.offboard_active or not sh.phase.startswith(OFFBOARD_PHASES) or sh.abort is not None \
+                    or L.flight_mode in ("OFFBOARD", "-"):
+                since = None
+                continue
+            since = since or time.monotonic()
+            if time.monotonic() - since < self.p.mode_change_s:
+                continue
+            link_ok = L.age_s() < 1.0 if hasattr(L, "age_s") else True
+            if L.flight_mode == "HOLD" and L.gnss_ok and link_ok and reentries < self.p.offboard_reentries:
+                reentries += 1
+                self.event(f"autopilot switched to {L.flight_mode} (offboard loss failsafe): re-entering offboard "
+                           f"({reentries}/{self.p.offboard_reentries})", logging.WARNING)
+                sp = self._setpoint(time.monotonic()) or self._last_sp
+                from inspector.mission.vehicle import NedSetpoint
+
+                try:
+                    if sp is None:
+                        raise VehicleError("no setpoint to resume with")
+                    await v.start_offboard(NedSetpoint(sp.north_m, sp.east_m, sp.down_m, sp.yaw_deg))
+                    self.event("offboard re-entered")
+                except VehicleError as e:
+                    self._abort("rtl", f"offboard could not be re-entered after the autopilot's {L.flight_mode}: {e}")
+                since = None
+            else:
+                self._abort("autopilot", f"the autopilot left offboard: mode {L.flight_mode}"
+                                         + ("" if L.flight_mode != "HOLD" else
+                                            f" (link ok {link_ok}, GNSS ok {L.gnss_ok}, re-entries {reentries})"))
 
     def _abort(self, action: str, reason: str) -> None:
         self.sh.abort = action
@@ -644,12 +705,19 @@ class MissionController:
                        f"(plant frame {np.round(self.home_model_m, 2).tolist()})")
             if L.battery_pct < self.sp.battery_rtl_pct + 10:
                 raise VehicleError(f"battery {L.battery_pct:.0f} % too low to start (RTL at {self.sp.battery_rtl_pct:.0f} %)")
+            if self.p.offboard_loss_hold:
+                try:
+                    await v.set_param_int("COM_OBL_RC_ACT", 5)
+                    self.event("offboard-loss failsafe: hold (COM_OBL_RC_ACT = 5)")
+                except VehicleError as e:
+                    self.event(f"offboard-loss failsafe left as configured ({e})", logging.WARNING)
             async with asyncio.TaskGroup() as tg:
                 tasks = [tg.create_task(self._telemetry_loop(), name="telemetry"),
                          tg.create_task(self._camera_loop(), name="camera"),
                          tg.create_task(self._localizer_loop(), name="localizer"),
                          tg.create_task(self._guidance_loop(), name="guidance"),
                          tg.create_task(self._safety_loop(), name="safety"),
+                         tg.create_task(self._offboard_watch(), name="offboard-watch"),
                          tg.create_task(run_dashboard(self.box, self._stop, self.headless), name="ui")]
                 try:
                     outcome = await self._sequence()
@@ -699,9 +767,12 @@ class MissionController:
         if not v.latest.in_air:
             return
         action = self.sh.abort or "rtl"
-        self.set_phase("return" if action == "rtl" else "landing")
+        self.set_phase("return" if action in ("rtl", "autopilot") else "landing")
         try:
-            if action == "land" or self.sh.gnss_lost_since is not None:
+            if v.latest.flight_mode in ("LAND", "RETURN_TO_LAUNCH"):
+                self.event(f"the autopilot is in {v.latest.flight_mode}: its action stands")
+                v.offboard_active = False
+            elif action == "land" or self.sh.gnss_lost_since is not None:
                 await v.land()
                 self.event("landing here")
             else:
@@ -761,6 +832,7 @@ class MissionRun:
     on_phase: Callable[[str], None] | None = None
     params: ControllerParams = field(default_factory=ControllerParams)
     controller: "MissionController | None" = None
+    notes: list = field(default_factory=list)  # preflight notes (detector fallback) for events.log/summary
 
 
 def prepare_run_folder(mr: MissionRun, source: str) -> tuple[object, object, object]:
@@ -811,6 +883,8 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
     ctl = MissionController(mr.cfg, mr.plant, mr.plan, pipeline, mr.camera, run, flight, mr.params, mr.headless,
                             mr.truth_probe, mr.on_phase)
     mr.controller = ctl
+    for n in mr.notes:
+        ctl.event(f"preflight: {n}", logging.WARNING)
     result = None
     try:
         async with connected(url, mr.params.connect_timeout_s) as vehicle:
@@ -842,6 +916,8 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
                                    ctl.now(), pipeline.n_frames)
         summary = build_summary(result, len(ids), done, mr.cfg.mission.coverage_threshold, mr.faults,
                                 mr.detector_name)
+        if mr.notes:
+            summary["preflight_notes"] = list(mr.notes)
         write_summary(mr.run_dir, summary)
         write_report(mr.run_dir, summary, result, mr.plan, mr.plant, cov)
         run.close()

@@ -14,6 +14,7 @@ Everything here is synchronous; the controller runs `FramePipeline.process` in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -72,13 +73,34 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant):
     raise ConfigError(f"detector {method!r} is not one of unet, yolo, edge")
 
 
+def mission_detector(cfg, requested: str | None, cam: CameraModel, plant: Plant) -> tuple[object, str, str]:
+    """The mission's detector: `requested` (--detector) or the configured `detector.method`.
+
+    A configured (not requested) learned detector whose weights are missing or unusable falls
+    back to the edge method; the returned note says so (preflight log and events.log). An
+    explicitly requested detector never falls back: its WeightsError is raised.
+
+    Returns
+    -------
+    (detector, method actually used, note ("" when no fallback happened))
+    """
+    method = requested or cfg.detector.method
+    try:
+        return build_detector(cfg, method, cam, plant), method, ""
+    except WeightsError as e:
+        if requested or method == "edge":
+            raise
+        note = f"detector fallback: the configured detector {method!r} cannot start ({e}); flying with the edge method"
+        return build_detector(cfg, "edge", cam, plant), "edge", note
+
+
 # --------------------------------------------------------------------------- telemetry
 
 
 class TelemetryHistory:
     """Recent telemetry samples (monotonic t_s) with interpolation to a frame time (thread-safe)."""
 
-    def __init__(self, maxlen: int = 400) -> None:
+    def __init__(self, maxlen: int = 3000) -> None:
         self._d: deque[TelemetrySample] = deque(maxlen=maxlen)
         self._lock = threading.Lock()
 
@@ -91,6 +113,21 @@ class TelemetryHistory:
     def latest(self) -> TelemetrySample | None:
         with self._lock:
             return self._d[-1] if self._d else None
+
+    def displacement_enu_m(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """Vehicle displacement (ENU) from t0_s to t1_s, the trapezoid integral of the telemetry
+        velocity [m]; None when the history does not cover the interval or has no velocity."""
+        with self._lock:
+            d = list(self._d)
+        if len(d) < 2 or t1_s <= t0_s or d[0].t_s > t0_s + 0.2:
+            return None
+        ts = np.array([s.t_s for s in d])
+        v = np.array([[s.ve_m_s, s.vn_m_s, -s.vd_m_s] for s in d], float)
+        if not np.isfinite(v).all():
+            return None
+        grid = np.concatenate([[t0_s], ts[(ts > t0_s) & (ts < t1_s)], [t1_s]])
+        vg = np.stack([np.interp(grid, ts, v[:, i]) for i in range(3)], axis=1)
+        return ((vg[1:] + vg[:-1]) * 0.5 * np.diff(grid)[:, None]).sum(axis=0)
 
     def at(self, t_s: float) -> TelemetrySample | None:
         """Linear interpolation (angles through the wrap) at t_s; the newest sample when t_s is newer."""
@@ -169,10 +206,13 @@ class FramePipeline:
         self.n_frames = 0
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
-        self.reanchor_gap_s = 1.0  # a gap between processed frames longer than this resets the tracks [s]
+        self.reanchor_gap_s = 1.0  # frame gaps longer than this may reset the tracks [s]
+        self.reanchor_move_cols = 0.35  # ... when the camera moved more than this many columns [-]
+        self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
         self.n_reanchors = 0
         self._assoc_params: AssociationParams | None = None
         self._anchored = False  # the association had ids in this row (an anchor was seen)
+        self._ref: tuple[float, Pose] | None = None  # (t_s, filtered pose) of the last accepted PnP frame
         self._last_t_s: float | None = None
 
     def start_row(self, rp: RowPlan, init: str = "any") -> None:
@@ -182,6 +222,8 @@ class FramePipeline:
         self.associator = Associator(self.plant, self.cam, rp.row, self._assoc_params)
         self._anchored = False
         self._last_t_s = None
+        self._ref = None
+        self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
 
         def assoc(frame, t_s, dets, image, pred):
             a = self.associator.update(frame, t_s, dets, image, pred)
@@ -190,6 +232,12 @@ class FramePipeline:
 
         self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc)
         self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
+
+    def _moved_since(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """ENU displacement of the vehicle from t0 to t1 integrated from the telemetry velocity [m]."""
+        if self.tel_history is None:
+            return None
+        return self.tel_history.displacement_enu_m(t0_s, t1_s)
 
     def process(self, frame, tel: TelemetrySample | None, save_patches: bool) -> FrameResult:
         """Run the whole per-frame chain on one Frame (inspector.frames.Frame)."""
@@ -204,20 +252,32 @@ class FramePipeline:
         gap_s = frame.t_s - self._last_t_s if self._last_t_s is not None else 0.0
         self._last_t_s = frame.t_s
         if self._anchored and self.associator.initialised and gap_s > self.reanchor_gap_s:
-            # the LK tracks cannot bridge this gap (they would carry ids to the neighbouring columns):
-            # drop them and re-anchor from the predicted pose below
-            self.associator = Associator(self.plant, self.cam, self.row, self._assoc_params)
-            note = f"no frame for {gap_s:.1f} s: tracks dropped, re-anchoring from the predicted pose"
+            moved = self._moved_since(frame.t_s - gap_s, frame.t_s)
+            if moved is None or float(np.linalg.norm(moved[:2])) > self.reanchor_move_cols * self._col_m:
+                # the LK tracks cannot bridge this (on the periodic rows they would carry the ids to the
+                # neighbouring columns): drop them and re-anchor below
+                self.associator = Associator(self.plant, self.cam, self.row,
+                                             dataclasses.replace(self._assoc_params, init="any"))
+                note = (f"no frame for {gap_s:.1f} s (camera moved "
+                        f"{'?' if moved is None else f'{np.linalg.norm(moved[:2]):.2f}'} m): tracks dropped")
         est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
         a = self.last_association
         if a is not None and self.associator.initialised:
             self._anchored = True
+            if est.status == "pnp" and est.pose is not None:
+                self._ref = (frame.t_s, est.pose)
         elif a is not None and self._anchored and est.pose is not None:
-            # tracking lost after the anchor: ids from the model projected with the filter's pose
-            n = seed_association_from_pose(self.associator, a, est.pose)
+            # tracking lost after the anchor: ids from the model projected with the pose dead-reckoned
+            # from the last accepted vision pose (GNSS velocity; immune to GNSS position jumps)
+            pose, how = est.pose, "filter"
+            if self._ref is not None:
+                d = self._moved_since(self._ref[0], frame.t_s)
+                if d is not None:
+                    pose, how = Pose(est.pose.r_world_from_cam, self._ref[1].position_m + d), "dead-reckoned"
+            n = seed_association_from_pose(self.associator, a, pose)
             if n:
                 self.n_reanchors += 1
-                note = (note + "; " if note else "") + f"association re-anchored from the predicted pose ({n} modules)"
+                note = (note + "; " if note else "") + f"association re-anchored from the {how} pose ({n} modules)"
         cam_vehicle = None
         if tel is not None:
             pos, _, _ = self.localizer.telemetry_to_model(tel)

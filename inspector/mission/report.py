@@ -2,8 +2,8 @@
 
 summary.json fields (stable): ``landed``, ``modules_total``, ``modules_with_valid_patch``,
 ``coverage``, ``standoff_rms_m``, ``view_angle_err_p95_deg``, ``setpoint_rate_hz``,
-``setpoint_gap_p99_s``, ``faults``, ``outcome``, plus ``success`` (landed and coverage >=
-threshold), ``coverage_threshold``, ``error_source`` ("truth" in sim: true camera vs the
+``setpoint_gap_p99_s``, ``faults``, ``outcome``, plus ``success`` (the mission completed,
+landed and coverage >= threshold; an aborted mission is no success whatever it covered), ``coverage_threshold``, ``error_source`` ("truth" in sim: true camera vs the
 row; "estimate" in fly: the filtered pose), ``standoff_rms_gnss_only_m`` (the same flight
 without the vision offset: every sample moved by the offset the vision estimated -- the
 vehicle tracks its setpoint in its own GNSS frame, so that is where a GNSS-only setpoint would
@@ -51,7 +51,7 @@ def build_summary(result, modules_total: int, modules_with_valid_patch: int, cov
         "setpoint_gap_p99_s": _num(gap99),
         "faults": list(faults),
         "outcome": result.outcome,
-        "success": bool(result.landed and cov >= coverage_threshold),
+        "success": bool(result.outcome == "completed" and result.landed and cov >= coverage_threshold),
         "coverage_threshold": coverage_threshold,
         "error_source": st.err_source,
         "standoff_rms_gnss_only_m": _num(np.sqrt(np.mean(sg ** 2))) if sg.size else None,

@@ -30,6 +30,7 @@ try:  # the import is the only place mavsdk enters the application
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.gimbal import GimbalAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
     from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
     from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
@@ -128,6 +129,7 @@ class Vehicle:
         self.action = ActionAsync(system)
         self.offboard = OffboardAsync(system)
         self.gimbal = GimbalAsync(system)
+        self.param = ParamAsync(system)
         self.command_timeout_s = command_timeout_s
         self.latest = LatestTelemetry()
         self._tasks: list[asyncio.Task] = []
@@ -235,6 +237,13 @@ class Vehicle:
             raise
         except Exception as e:  # MAVSDK ActionError / OffboardError / GimbalError carry the result
             raise VehicleCommandError(f"{what} failed: {e}") from None
+
+    async def set_param_int(self, name: str, value: int, timeout_s: float = 5.0) -> None:
+        """Set an integer autopilot parameter (VehicleCommandError when refused or unanswered)."""
+        await self._call(f"set parameter {name} = {value}", self.param.set_param_int(name, int(value)), timeout_s)
+
+    async def get_param_int(self, name: str, timeout_s: float = 5.0) -> int:
+        return int(await self._call(f"get parameter {name}", self.param.get_param_int(name), timeout_s))
 
     async def arm(self) -> None:
         await self._call("arm", self.action.arm())
