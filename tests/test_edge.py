@@ -556,3 +556,13 @@ def test_single_line_border_points_agree_with_the_vectorised_ones():
             got = sorted(map(tuple, np.round(one, 9)))
             want = sorted(map(tuple, np.round([a[0], b[0]], 9)))
             assert np.allclose(got, want)
+
+
+def test_full_resolution_masks_are_accepted():
+    plant, ren, cam, poses, size = _rendered_case("ppb")
+    img, tr = ren.render_with_truth(poses[2], t_s=0.6, masks=True)
+    low = cv2.resize(tr.row_mask, (400, 225), interpolation=cv2.INTER_NEAREST)
+    a = EdgeDetector(cam, module_size_m=size, mask_fn=lambda im: low).analyze(img)
+    b = EdgeDetector(cam, module_size_m=size, mask_fn=lambda im: tr.row_mask).analyze(img)
+    assert len(a.detections.modules) >= 20
+    assert abs(len(a.detections.modules) - len(b.detections.modules)) <= 2

@@ -657,6 +657,9 @@ class EdgeDetector:
             if raw.ndim != 2 or raw.dtype != np.uint8:
                 raise DetectorInputError(f"edge detector: mask_fn must return a 2D uint8 mask, got "
                                          f"shape {raw.shape} dtype {raw.dtype}")
+            if raw.shape[1] > 480:  # e.g. a full-resolution mask: analyse it at pre-seg resolution
+                raw = cv2.resize(raw, (400, max(int(round(400 * raw.shape[0] / raw.shape[1])), 1)),
+                                 interpolation=cv2.INTER_NEAREST)
             work_mask = mask_to_work(presegmentation_keep(raw, p.mask_axis_dist), rect, p.mask_dilate_px)
             clock.lap("preseg")
 
