@@ -337,6 +337,7 @@ def test_gnss_loss_and_jump_as_px4_shows_them(flight_backend):
         assert not (await link.tel.health()).is_armable
         await failure.inject(FailureUnit.SENSOR_GPS, FailureType.OK, 0)
         await link.ready()
+        await asyncio.sleep(link.b.wall(8.0))     # the estimate re-converges onto the GNSS
         # jump: FailureType.WRONG steps the GNSS position by 5 m; the estimate follows
         p0 = (await link.ned()).position
         await failure.inject(FailureUnit.SENSOR_GPS, FailureType.WRONG, 0)
