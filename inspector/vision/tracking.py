@@ -1,6 +1,7 @@
 """Module tracking in the image sequence (paper: "Module Tracking in an Image Sequence").
 
-Each detection is represented by feature points (its centre and four corners). Pyramidal
+Each detection is represented by feature points (its centre and four corners; with many
+tracks only the centres plus the corners of a spread subset, `max_lk_points`). Pyramidal
 Lucas-Kanade optical flow (cv2.calcOpticalFlowPyrLK) from the previous image to the new one
 predicts where every track's points moved; a track's predicted centre is the median of its
 points' flows applied to its centre, or (normally) the RANSAC homography of all the frame's
@@ -29,7 +30,10 @@ class TrackerParams:
     """alpha : gate factor of the paper [-]; max_missed : frames a track survives unseen [-];
     lk_win_px : LK window [px]; lk_levels : pyramid levels [-]; max_fb_err_px : forward-backward
     consistency limit of a flow vector [px]; max_side_px : images are downscaled for LK so their
-    larger side is at most this [px]."""
+    larger side is at most this [px]; max_lk_points : cap on the feature points sent to LK per
+    frame (every track's centre, plus the four corners of as many evenly spread tracks as fit;
+    0 = no cap) [-]: LK costs ~15 us per point and direction, and the frame homography needs
+    far fewer than five points per module."""
 
     alpha: float = 0.8
     max_missed: int = 5
@@ -37,6 +41,7 @@ class TrackerParams:
     lk_levels: int = 3
     max_fb_err_px: float = 1.5
     max_side_px: int = 640
+    max_lk_points: int = 120
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,7 +114,8 @@ class ModuleTracker:
         pred = {i: self._tracks[i]["center"] + self._tracks[i]["vel"] for i in ids}
         if gray is None or self._prev_gray is None or gray.shape != self._prev_gray.shape:
             return pred
-        pts = np.concatenate([self._tracks[i]["points"] for i in ids]).astype(np.float32) * self._scale
+        sel = self._lk_points(ids)
+        pts = np.concatenate([self._tracks[i]["points"][k] for i, k in zip(ids, sel)]).astype(np.float32) * self._scale
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
         win = (self.p.lk_win_px, self.p.lk_win_px)
         # start from the constant-velocity guess: the periodic cells then cannot pull LK a period off
@@ -138,8 +144,8 @@ class ModuleTracker:
             q = q[:, :2] / q[:, 2:3]
             return {i: q[k] for k, i in enumerate(ids)}
         k = 0
-        for i in ids:
-            n = len(self._tracks[i]["points"])
+        for i, ks in zip(ids, sel):
+            n = len(ks)
             g = good[k:k + n]
             if g.sum() >= 2:
                 pred[i] = self._tracks[i]["center"] + np.median(flow[k:k + n][g], axis=0)
@@ -147,6 +153,16 @@ class ModuleTracker:
                 pred[i] = self._tracks[i]["center"] + self.last_flow_px  # frame-wide motion
             k += n
         return pred
+
+    def _lk_points(self, ids: list[int]) -> list[np.ndarray]:
+        """Per track, the indices of its points (0 = centre, 1-4 = corners) that go to LK."""
+        n_pts = [len(self._tracks[i]["points"]) for i in ids]
+        cap = self.p.max_lk_points
+        if cap <= 0 or sum(n_pts) <= cap:
+            return [np.arange(n) for n in n_pts]
+        n_full = max(0, (cap - len(ids)) // 4)  # tracks that keep their corners too
+        full = set(np.round(np.linspace(0, len(ids) - 1, n_full)).astype(int).tolist()) if n_full else set()
+        return [np.arange(n) if j in full else np.arange(1) for j, n in enumerate(n_pts)]
 
     def update(self, image: np.ndarray | None, detections: Sequence[ModuleDetection]) -> list[Track]:
         """Associate this frame's detections with the tracks; returns one Track per live track.
