@@ -37,7 +37,7 @@ import numpy as np
 from inspector.camera import CameraModel, project_points
 from inspector.plant import Plant
 from inspector.types import Detections, ModuleDetection, Pose
-from inspector.vision.anchors import AnchorParams, Anchors, detect_anchors
+from inspector.vision.anchors import AnchorParams, Anchors, detect_anchors, gap_seen_across
 from inspector.vision.structure import Structure, StructureParams, infer_structure
 from inspector.vision.tracking import ModuleTracker, TrackerParams
 
@@ -526,7 +526,7 @@ class Associator:
             return None
         rvec, tvec = cv2.solvePnPRefineLM(w, i, self.cam.k, self.cam.dist_array, rvec, tvec)
         proj, _ = cv2.projectPoints(w, rvec, tvec, self.cam.k, self.cam.dist_array)
-        if np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))) > 0.1 * float(np.median(s.extents_px[:, 0])):
+        if np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))) > 0.25 * float(np.median(s.extents_px[:, 0])):
             return None
         return Pose.from_opencv(rvec, tvec)
 
@@ -561,6 +561,9 @@ class Associator:
             if not np.isfinite(d[o[0]]) or d[o[0]] > 0.5 * w or (len(d) > 1 and d[o[1]] < 2.0 * d[o[0]]):
                 continue
             mg = model[int(o[0])]
+            if len(s.rows[g.row_group]) != max(b.n_lines for b in self.plant.benches(mg.row)) \
+                    or not gap_seen_across(s, g):
+                continue  # that row is not seen across the gap in every line (border): not located
             out.append(GapPoint(g.point_px[0], g.point_px[1], mg.row, mg.bench_a, mg.bench_b))
         return out
 
