@@ -104,3 +104,20 @@ def test_registry_builds_by_name_and_rejects_unknown(tmp_path):
 def test_registry_knows_edge():
     det = make_detector("edge")
     assert det.name == "edge"
+
+
+def test_mask_boxes_grow_in_proportion_to_size():
+    # two blocks eroded by 10 % of their width per side: grow_frac = 0.1 / 0.8 restores both
+    mask = np.zeros((200, 300), np.uint8)
+    truth = [(20, 20, 10, 30), (100, 40, 40, 80)]  # x, y, w, h of the un-eroded modules
+    for x, y, w, h in truth:
+        e = int(round(0.1 * w))
+        mask[y + e:y + h - e, x + e:x + w - e] = 1
+    boxes = boxes_from_mask(mask, open_px=0, grow_px=0.5, grow_frac=0.1 / 0.8, min_area_px=1)
+    assert len(boxes) == 2
+    for (box, _, _), (x, y, w, h) in zip(sorted(boxes, key=lambda b: b[0].center_px[0]), truth):
+        np.testing.assert_allclose(box.center_px, (x + w / 2 - 0.5, y + h / 2 - 0.5), atol=1e-3)
+        np.testing.assert_allclose(box.size_px, (w, h), atol=0.6)
+    fixed = boxes_from_mask(mask, open_px=0, grow_px=0.5, min_area_px=1)
+    big = max(fixed, key=lambda b: b[0].size_px[0])[0]
+    assert big.size_px[0] < 40 - 6  # without grow_frac the big block stays 8 px too narrow

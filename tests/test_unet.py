@@ -128,6 +128,38 @@ def test_missing_and_garbage_weights(tmp_path):
         UNetDetector(weights=junk)
 
 
+def test_full_resolution_net_with_proportional_growth(tmp_path):
+    # a stride-1 net (output at the input resolution) and small far-module-sized rectangles
+    path = brightness_net(tmp_path / "full.onnx", pool=1)
+    small = [OrientedBox((300.0 + 60 * k, 500.0), (40.0, 90.0), 0.0) for k in range(5)]  # 20 px gaps
+    det = UNetDetector(weights=path, threads=1, grow_px=0.5, grow_frac=0.0, min_area_px=12)
+    dets = det.detect(scene(small + TRUTH))
+    assert len(dets.modules) == 8
+    match(dets, small + TRUTH, 0.85)
+    with pytest.raises(WeightsError, match="grow_frac"):
+        UNetDetector(weights=path, threads=1, grow_frac=1.5)
+
+
+def test_scaled_label_erosion_is_proportional_to_module_width():
+    from inspector.train.data import eroded_instances, scaled_eroded_instances
+
+    ids = np.zeros((80, 140), np.uint16)
+    ids[10:20, 10:30] = 1  # 10 px wide
+    ids[10:20, 30:50] = 2  # touching neighbour
+    ids[30:70, 60:100] = 3  # 40 px wide
+    count = lambda m: [int(np.count_nonzero(m[ids == k])) for k in (1, 2, 3)]  # noqa: E731
+    # fixed 1 px (frac 0) equals the integer erosion; touching neighbours get a 2 px gap
+    assert count(scaled_eroded_instances(ids, 0.0, 1.0)) == count(eroded_instances(ids, 1)) == [144, 144, 1444]
+    # 12 % of the width: the small module keeps the 1 px minimum, the big one loses 5 px per side
+    m = scaled_eroded_instances(ids, 0.12, 1.0)
+    assert count(m) == [8 * 18, 8 * 18, 30 * 30]
+    assert not m[10:20, 29:31].any()  # separated
+    soft = scaled_eroded_instances(ids, 0.12, 1.0, soft=True)
+    assert soft.dtype == np.float32 and soft.min() == 0.0 and soft.max() == 1.0
+    assert np.all((soft > 0.5) == (m > 0))  # the binary mask is the soft one at 0.5
+    assert soft[ids == 0].max() == 0.0
+
+
 def test_presegmenter_mask_at_image_resolution(tmp_path):
     path = brightness_net(tmp_path / "pre.onnx", in_wh=(400, 240))
     pre = PreSegmenter(weights=path, threads=1, threshold=0.5)
@@ -214,3 +246,38 @@ def test_shipped_preseg_covers_the_visible_modules(rendered_flight):
                 inside += int(m[c[1], c[0]] > 0)
                 total += 1
     assert total > 50 and inside / total >= 0.95, (inside, total)
+
+
+def test_projected_truth_and_false_positive_count(rendered_flight):
+    """Border-cut truth: the visible.csv quads are among the projected ones (exactly), the
+    extra ones are clipped to the image, and only a detection matching no module is an FP."""
+    from inspector.train.evaluate import ProjectedTruth, count_false_positives, match_visible
+    from inspector.vision.postprocess import order_corners
+    from inspector.vision.truth_detector import detection_from_quad
+
+    folder = rendered_flight[0]
+    truth = ProjectedTruth(folder)
+    frames = list(_frames_with_truth(folder))
+    vis = frames[0][1]
+    quads = truth.quads(0)
+    assert len(quads) > len(vis) > 8
+    for q in vis:  # each fully visible module has a projected polygon with the same corners
+        best = min(quads, key=lambda p: np.abs(p.mean(0) - q.mean(0)).sum())
+        assert len(best) == 4 and quad_iou(best, q) > 0.999
+    w, h = truth.cam.width, truth.cam.height
+    allp = np.concatenate(quads)
+    assert allp[:, 0].min() >= -0.51 and allp[:, 0].max() <= w - 0.49
+    assert allp[:, 1].min() >= -0.51 and allp[:, 1].max() <= h - 0.49
+    cut = [p for p in quads if np.isclose(p, -0.5, atol=1e-3).any() or np.isclose(p[:, 0], w - 0.5).any()
+           or np.isclose(p[:, 1], h - 0.5).any()]
+    assert cut, "expected modules cut by the image border"
+    # detections: every visible module, every border-cut module, and one bogus box
+    dets = [detection_from_quad(q) for q in vis]
+    cut4 = [p for p in cut if len(p) == 4]  # clipped along one border: still a quadrilateral
+    assert cut4
+    dets += [detection_from_quad(order_corners(p)) for p in cut4]
+    bogus = np.array([[5.0, 5.0], [40.0, 5.0], [40.0, 30.0], [5.0, 30.0]]) + [w / 2, 2]
+    dets.append(detection_from_quad(bogus))
+    k, used = match_visible(dets, vis)
+    assert k == len(vis)
+    assert count_false_positives(dets, used, quads) == 1

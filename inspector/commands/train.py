@@ -30,6 +30,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the machine may be shared)")
     parser.add_argument("--crop", default="256x144",
                         help="random training crops WxH of the network input (unet 480x272, preseg 400x240), or 'none'")
+    parser.add_argument("--out-stride", type=int, choices=[1, 2], default=2,
+                        help="unet: 1 = full-resolution mask (sub-pixel head), 2 = half resolution")
+    parser.add_argument("--erode-px", type=float, default=None,
+                        help="label erosion per side at content resolution [px] (default unet 2, preseg 0; "
+                             "with --erode-frac its minimum)")
+    parser.add_argument("--erode-frac", type=float, default=0.0,
+                        help="label erosion per side as a fraction of each module's width (0 = fixed --erode-px)")
+    parser.add_argument("--far-weight", type=float, default=1.0,
+                        help="sampling weight of training views from >= 18 m (index.csv distance_m)")
     parser.add_argument("--max-images", type=int, default=None, help="use at most this many images")
     parser.add_argument("--data-note", default="", help="free text describing the data for the manifest")
     parser.add_argument("--synthetic", type=int, default=0,
@@ -46,6 +55,12 @@ def run(args: argparse.Namespace) -> int:
             "(AGPL; `pip install --no-deps ultralytics` after CPU torch) and many CPU hours from "
             "scratch; the runtime accepts any Ultralytics-exported YOLOv8-seg ONNX via "
             "weights/manifest.toml (see weights/MODEL_CARD.md)")
+    if not 0.0 <= args.erode_frac < 0.4:
+        raise InspectorError(f"--erode-frac {args.erode_frac} must be in [0, 0.4)")
+    if args.far_weight <= 0 or (args.erode_px is not None and args.erode_px < 0):
+        raise InspectorError(f"--far-weight {args.far_weight} must be > 0 and --erode-px {args.erode_px} >= 0")
+    if args.kind == "preseg" and args.out_stride != 2:
+        raise InspectorError("--out-stride 1 is for unet only (the row-area mask needs no full resolution)")
     if args.epochs < 1 or args.batch < 1 or args.threads < 1:
         raise InspectorError(f"--epochs {args.epochs}, --batch {args.batch}, --threads {args.threads} must be >= 1")
     data = args.data
@@ -72,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
             raise InspectorError(f"--crop {args.crop}: W and H must be multiples of 16 within {iw}x{ih}")
         crop = (cw, ch)
     cfg = TrainConfig(kind=args.kind, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
-                      threads=args.threads, max_images=args.max_images, crop_wh=crop)
+                      threads=args.threads, max_images=args.max_images, crop_wh=crop,
+                      out_stride=args.out_stride, erode_frac=args.erode_frac, erode_px=args.erode_px,
+                      far_weight=args.far_weight)
     command = "inspector " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["train"] \
         else f"inspector train {args.kind} --data {data} --out {args.out} --epochs {args.epochs} --seed {args.seed}"
     result = train_segmenter(data, args.out, cfg, command)

@@ -13,7 +13,11 @@ user-supplied annotated images)::
 
 Module labels for the U-Net are the instance masks eroded by ``erode_px`` (at the network's
 content resolution): the paper erodes labels so that neighbouring modules are separated in
-the prediction, and the detector's post-processing grows the rectangles back.
+the prediction, and the detector's post-processing grows the rectangles back. With
+``erode_frac > 0`` the erosion of each instance is proportional to its own size instead
+(:func:`scaled_eroded_instances`): a fixed 2 px takes 40 % of a 10 px wide far module but
+only 10 % of a near one, so the far modules' labels became slivers that the post-processing
+removed (PPA2 at 23 m).
 """
 
 from __future__ import annotations
@@ -91,6 +95,46 @@ def eroded_instances(ids: np.ndarray, erode_px: int) -> np.ndarray:
     return ((lo == hi) & (ids > 0)).astype(np.uint8)
 
 
+def scaled_eroded_instances(ids: np.ndarray, erode_frac: float, erode_min_px: float = 1.0,
+                            soft: bool = False) -> np.ndarray:
+    """Instance pixels deeper than ``e = max(erode_min_px, erode_frac * s)`` inside their
+    instance, ``s`` being the instance's width (twice its largest inscribed radius: the
+    shorter side of a rectangle).
+
+    Depth is measured to the nearest pixel edge shared with another id (background or another
+    instance), so touching instances are separated by the sum of their erosions. For an
+    integer erosion ``e`` and ``erode_frac = 0`` this equals :func:`eroded_instances` up to the
+    chessboard-vs-Euclidean corner rounding.
+
+    Parameters
+    ----------
+    ids : (H, W) instance ids, 0 = background
+    erode_frac : erosion per side as a fraction of the instance width [-]
+    erode_min_px : smallest erosion per side [px]
+    soft : False: uint8 {0, 1} (depth > e); True: float32 coverage ``clip(depth - e + 0.5, 0, 1)``
+        (the fraction of the pixel beyond the eroded edge, so the label edge is sub-pixel)
+    """
+    from scipy import ndimage
+
+    ids = np.asarray(ids)
+    if ids.dtype not in (np.uint8, np.uint16):
+        ids = ids.astype(np.uint16)
+    k = np.ones((3, 3), np.uint8)
+    edge = (cv2.erode(ids, k, borderType=cv2.BORDER_REPLICATE) != cv2.dilate(ids, k, borderType=cv2.BORDER_REPLICATE))
+    inner = (ids > 0) & ~edge
+    # distance of each pixel centre to the nearest edge pixel's centre; + 0.5 = to the edge line
+    depth = cv2.distanceTransform(inner.astype(np.uint8), cv2.DIST_L2, 5) + np.float32(0.5)
+    depth[ids == 0] = 0.0
+    n = int(ids.max())
+    if n == 0:
+        return np.zeros(ids.shape, np.float32 if soft else np.uint8)
+    width = 2.0 * np.asarray(ndimage.maximum(depth, ids, index=np.arange(n + 1)), np.float32)
+    erosion = np.maximum(np.float32(erode_min_px), np.float32(erode_frac) * width)
+    if soft:
+        return np.where(ids > 0, np.clip(depth - erosion[ids] + 0.5, 0.0, 1.0), 0.0).astype(np.float32)
+    return ((depth > erosion[ids]) & (ids > 0)).astype(np.uint8)
+
+
 def read_ids(path: Path) -> np.ndarray:
     ids = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if ids is None:
@@ -101,15 +145,17 @@ def read_ids(path: Path) -> np.ndarray:
 
 
 def prepare(files: list[SampleFiles], kind: str, content_wh: tuple[int, int], input_wh: tuple[int, int],
-            out_stride: int = 2, erode_px: int = 2) -> tuple[np.ndarray, np.ndarray]:
+            out_stride: int = 2, erode_px: int = 2, erode_frac: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Load and resize a set once: images (N, H_in, W_in, 3) uint8 RGB, targets (N, H_m, W_m) float32.
 
     Targets are soft (area-averaged) at the output resolution; the padding is background.
+    ``erode_frac > 0`` selects the size-proportional erosion (``erode_px`` is then its
+    minimum per side), see :func:`scaled_eroded_instances`.
     """
     cw, ch = content_wh
     iw, ih = input_wh
     mw, mh = iw // out_stride, ih // out_stride
-    cmw, cmh = cw // out_stride, int(round(ch / out_stride))
+    cmw, cmh = cw // out_stride, int(round(ch / out_stride))  # content on the output grid
     xs = np.zeros((len(files), ih, iw, 3), np.uint8)
     ys = np.zeros((len(files), mh, mw), np.float32)
     for i, f in enumerate(files):
@@ -124,7 +170,10 @@ def prepare(files: list[SampleFiles], kind: str, content_wh: tuple[int, int], in
         else:
             ids = read_ids(f.mask)
             ids = cv2.resize(ids, (cw, ch), interpolation=cv2.INTER_NEAREST)
-            t = eroded_instances(ids, erode_px).astype(np.float32)
+            if erode_frac > 0:
+                t = scaled_eroded_instances(ids, erode_frac, erode_px, soft=True)
+            else:
+                t = eroded_instances(ids, erode_px).astype(np.float32)
         ys[i, :cmh, :cmw] = cv2.resize(t, (cmw, cmh), interpolation=cv2.INTER_AREA)
     return xs, ys
 

@@ -4,9 +4,17 @@
 
 Success = detected / possible module instances, possible = every module of
 ``truth/visible.csv`` (fully inside the frame, not occluded), detected = a detection with
-IoU >= 0.5 against the true quad (one detection matches at most one module). Also reports
-false positives per frame (detections matching no visible module; detections of partly
-visible modules at the border count as false positives here, so this is an upper bound).
+IoU >= 0.5 against the true quad (one detection matches at most one module).
+
+False positives per frame are counted properly: a detection is a false positive only if it
+matches (IoU >= 0.5) no true module at all. Besides the fully visible modules of
+visible.csv, the truth includes every module of the TRUE plant (``truth/plant_truth.geojson``
+with the true camera pose: ``truth/poses.csv`` mapped through ``truth/offset.json``) that is
+in front of the camera and partly inside the frame, its projected quad clipped to the image
+rectangle (border-cut modules). Occlusion is not modelled for these extra modules, so a
+detection of the visible part of a module hidden behind another row can still count as a
+false positive. The old upper bound (detections matching no fully visible module) is
+reported as ``unmatched_per_frame``.
 """
 
 from __future__ import annotations
@@ -43,8 +51,92 @@ def read_frames(folder: Path) -> list[tuple[int, Path]]:
         return [(int(r["frame"]), folder / r["file"]) for r in csv.DictReader(f)]
 
 
+class ProjectedTruth:
+    """Every true module's image quad per frame, clipped to the image (border-cut modules too).
+
+    Parameters
+    ----------
+    folder : simulated flight folder with camera.json, truth/poses.csv, truth/offset.json and
+        truth/plant_truth.geojson (falls back to plant.geojson, which differs from the rendered
+        plant by the per-bench jitter, when plant_truth.geojson is absent)
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        from inspector.camera import CameraModel
+        from inspector.plant import load_plant
+
+        folder = Path(folder)
+        self.cam = CameraModel.load(folder / "camera.json")
+        truth = folder / "truth" / "plant_truth.geojson"
+        self.plant = load_plant(truth if truth.is_file() else folder / "plant.geojson")
+        r = np.eye(3)
+        t = np.zeros(3)
+        off = folder / "truth" / "offset.json"
+        if truth.is_file() and off.is_file():
+            d = json.loads(off.read_text())
+            r, t = np.asarray(d["r_model_from_true"], float), np.asarray(d["t_model_from_true_m"], float)
+        poses = folder / "truth" / "poses.csv"
+        if not poses.is_file():
+            raise FlightFolderError(f"{folder}: truth/poses.csv is missing (not a simulated flight?)")
+        self._poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        from inspector.types import matrix_from_quat_wxyz
+
+        with open(poses, newline="") as f:
+            for row in csv.DictReader(f):
+                r_m = matrix_from_quat_wxyz([float(row[k]) for k in ("qw", "qx", "qy", "qz")])
+                c_m = np.array([float(row["x_m"]), float(row["y_m"]), float(row["z_m"])])
+                # pose in the model frame -> the true plant's frame: p_true = R^T (p_model - t)
+                self._poses[int(row["frame"])] = (r.T @ r_m, r.T @ (c_m - t))
+        w, h = self.cam.width, self.cam.height
+        self._image = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float32)
+
+    def quads(self, frame: int) -> list[np.ndarray]:
+        """(K, 2) convex polygons [px] of the modules partly or fully inside `frame`."""
+        from inspector.camera import project_points
+        from inspector.types import Pose
+
+        if frame not in self._poses:
+            raise FlightFolderError(f"truth/poses.csv has no frame {frame}")
+        pose = Pose(*self._poses[frame])
+        px, z = project_points(self.cam, pose, self.plant.corners_m.reshape(-1, 3))
+        px, z = px.reshape(-1, 4, 2), z.reshape(-1, 4)
+        w, h = self.cam.width, self.cam.height
+        ok = (z > 0.5).all(1) & (px[..., 0].max(1) > 0) & (px[..., 0].min(1) < w - 1) \
+            & (px[..., 1].max(1) > 0) & (px[..., 1].min(1) < h - 1)
+        out = []
+        for q in px[ok]:
+            area, poly = cv2.intersectConvexConvex(q.astype(np.float32), self._image)
+            if area > 1.0 and poly is not None:
+                out.append(poly.reshape(-1, 2))
+        return out
+
+
+def count_false_positives(dets, used: set[int], all_quads: list[np.ndarray], min_iou: float = 0.5) -> int:
+    """Detections not in `used` (matched to a visible module) matching no true module either."""
+    fp = 0
+    for j, d in enumerate(dets):
+        if j in used:
+            continue
+        cx, cy = d.center_px
+        hit = False
+        for q in all_quads:
+            if abs(cx - q[:, 0].mean()) > 400 or abs(cy - q[:, 1].mean()) > 400:
+                continue
+            if quad_iou(d.corners_px, q) >= min_iou:
+                hit = True
+                break
+        fp += not hit
+    return fp
+
+
 def match_counts(dets, quads, min_iou: float = 0.5) -> tuple[int, int]:
     """(matched modules, unmatched detections), greedy by IoU."""
+    k, used = match_visible(dets, quads, min_iou)
+    return k, len(dets) - len(used)
+
+
+def match_visible(dets, quads, min_iou: float = 0.5) -> tuple[int, set[int]]:
+    """(matched modules, indices of the matched detections), greedy by IoU."""
     pairs = []
     for i, q in enumerate(quads):
         for j, d in enumerate(dets):
@@ -59,32 +151,52 @@ def match_counts(dets, quads, min_iou: float = 0.5) -> tuple[int, int]:
         if i not in used_q and j not in used_d:
             used_q.add(i)
             used_d.add(j)
-    return len(used_q), len(dets) - len(used_d)
+    return len(used_q), used_d
 
 
-def evaluate_folder(folder: str | Path, detector, every: int = 1) -> dict:
+def evaluate_folder(folder: str | Path, detector, every: int = 1, max_frames: int | None = None) -> dict:
+    """Detection success, false positives per frame and timings of `detector` on `folder`.
+
+    Parameters
+    ----------
+    folder : simulated flight folder (truth/ needed)
+    detector : anything with ``detect(image_bgr) -> Detections``
+    every : use every `every`-th frame
+    max_frames : only the first `max_frames` frames of frames.csv (before `every`)
+    """
+    import time
+
     folder = Path(folder)
     vis = read_visible(folder)
-    found = possible = fp = frames = 0
-    total_ms = []
+    truth = ProjectedTruth(folder)
+    found = possible = fp = unmatched = frames = 0
+    total_ms, cpu_ms = [], []
     for k, (frame, path) in enumerate(read_frames(folder)):
+        if max_frames is not None and k >= max_frames:
+            break
         if k % every:
             continue
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is None:
             raise FlightFolderError(f"{path}: cannot read the frame")
+        c0 = time.process_time()
         dets = detector.detect(img)
+        cpu_ms.append((time.process_time() - c0) * 1e3)
         total_ms.append(dets.timings_ms.get("total", float("nan")))
         quads = vis.get(frame, [])
-        m, f = match_counts(dets.modules, quads)
+        m, used = match_visible(dets.modules, quads)
         found += m
         possible += len(quads)
-        fp += f
+        unmatched += len(dets.modules) - len(used)
+        fp += count_false_positives(dets.modules, used, truth.quads(frame))
         frames += 1
+    nan = float("nan")
     return {"folder": str(folder), "frames": frames, "possible": possible, "detected": found,
-            "success": found / possible if possible else float("nan"),
-            "fp_per_frame": fp / frames if frames else float("nan"),
-            "total_ms_median": float(np.median(total_ms)) if total_ms else float("nan")}
+            "success": found / possible if possible else nan,
+            "fp_per_frame": fp / frames if frames else nan,
+            "unmatched_per_frame": unmatched / frames if frames else nan,
+            "total_ms_median": float(np.median(total_ms)) if total_ms else nan,
+            "cpu_ms_median": float(np.median(cpu_ms)) if cpu_ms else nan}
 
 
 def main() -> None:
@@ -92,8 +204,9 @@ def main() -> None:
     ap.add_argument("folders", nargs="+", type=Path)
     ap.add_argument("--detector", default="unet")
     ap.add_argument("--every", type=int, default=1)
+    ap.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--weights", type=Path, default=None)
+    ap.add_argument("--weights", type=Path, default=None, help="manifest.toml to load the model from")
     a = ap.parse_args()
     from inspector.vision.detector import make_detector
 
@@ -101,7 +214,7 @@ def main() -> None:
     if a.weights is not None:
         kw["manifest"] = a.weights
     det = make_detector(a.detector, **kw)
-    res = [evaluate_folder(f, det, a.every) for f in a.folders]
+    res = [evaluate_folder(f, det, a.every, a.max_frames) for f in a.folders]
     print(json.dumps(res, indent=1))
 
 

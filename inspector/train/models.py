@@ -5,6 +5,12 @@ Why this shape (DESIGN.md "Stack facts"): a plain 4-level base-16 U-Net at 480x2
 the mask predicted at 1/2 of the input resolution take ~3 ms, so the latency budget is met
 by design. The encoder has 4 levels (1/2, 1/4, 1/8, 1/16 of the input); the decoder goes
 back up to 1/2 (``out_stride=2``) or to the input resolution (``out_stride=1``).
+
+At 23 m a module is only ~5x11 cells of the 1/2-resolution grid, too coarse to keep the
+label-erosion gaps between neighbours; ``head="shuffle"`` predicts the full-resolution mask
+from the 1/2-resolution features by a sub-pixel head (a 3x3 conv to 4 channels + depth-to-
+space): full-resolution output for almost the cost of ``out_stride=2`` (``out_stride=1``
+with ``head="conv"`` adds a full-resolution DSConv stage, ~3x the inference time).
 """
 
 from __future__ import annotations
@@ -37,13 +43,17 @@ class DSUNet(nn.Module):
     base : channels of the first level; level k has base * 2**k (k = 0..levels-1)
     levels : encoder levels (the input must be divisible by 2**levels)
     out_stride : 2 (mask at half the input resolution) or 1
+    head : "conv" (1x1 conv; with out_stride 1 after a full-resolution DSConv stage) or
+        "shuffle" (out_stride 1 only: 3x3 conv to 4 channels at 1/2 resolution, depth-to-space)
     """
 
-    def __init__(self, base: int = 16, levels: int = 4, out_stride: int = 2) -> None:
+    def __init__(self, base: int = 16, levels: int = 4, out_stride: int = 2, head: str = "conv") -> None:
         super().__init__()
         if out_stride not in (1, 2):
             raise ValueError(f"out_stride = {out_stride} must be 1 or 2")
-        self.levels, self.out_stride = levels, out_stride
+        if head not in ("conv", "shuffle") or (head == "shuffle" and out_stride != 1):
+            raise ValueError(f"head = {head!r} must be 'conv' or 'shuffle' (shuffle needs out_stride 1)")
+        self.levels, self.out_stride, self.head_kind = levels, out_stride, head
         ch = [base * 2 ** k for k in range(levels)]
         self.stem = nn.Sequential(nn.Conv2d(3, ch[0], 3, 2, 1, bias=False), nn.BatchNorm2d(ch[0]),
                                   nn.ReLU(inplace=True))
@@ -51,6 +61,9 @@ class DSUNet(nn.Module):
         self.down = nn.ModuleList([nn.Sequential(DSConv(ch[k - 1], ch[k], stride=2), DSConv(ch[k], ch[k]))
                                    for k in range(1, levels)])
         self.up = nn.ModuleList([DSConv(ch[k] + ch[k - 1], ch[k - 1]) for k in range(levels - 1, 0, -1)])
+        if head == "shuffle":
+            self.head = nn.Sequential(nn.Conv2d(ch[0], 4, 3, 1, 1), nn.PixelShuffle(2))
+            return
         if out_stride == 1:
             self.full = DSConv(ch[0] + 3, ch[0])
         self.head = nn.Conv2d(ch[0], 1, 1)
@@ -66,7 +79,7 @@ class DSUNet(nn.Module):
             skip = skips[-2 - k]
             x = F.interpolate(x, size=skip.shape[-2:], mode="nearest")
             x = u(torch.cat([x, skip], 1))
-        if self.out_stride == 1:
+        if self.out_stride == 1 and self.head_kind == "conv":
             x = F.interpolate(x, size=inp.shape[-2:], mode="nearest")
             x = self.full(torch.cat([x, inp], 1))
         return self.head(x)

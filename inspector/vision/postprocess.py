@@ -116,7 +116,8 @@ def mask_to_image_affine(mask_hw: tuple[int, int], image_hw: tuple[int, int],
 
 
 def boxes_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: int = 1,
-                    grow_px: float = 0.0, min_area_px: int = 4) -> list[tuple[OrientedBox, np.ndarray, float]]:
+                    grow_px: float = 0.0, min_area_px: int = 4,
+                    grow_frac: float = 0.0) -> list[tuple[OrientedBox, np.ndarray, float]]:
     """Binary mask -> one oriented box per connected component (at mask resolution).
 
     The paper's post-processing: erosion drops specks and splits modules that touch through
@@ -132,6 +133,9 @@ def boxes_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: i
     grow_px : added to each side of every rectangle [mask px]: compensates labels that were
         eroded at training time, plus the half pixel that a pixel-centre contour loses
     min_area_px : components smaller than this (after opening) are dropped [mask px^2]
+    grow_frac : further growth per side as a fraction of the rectangle's shorter side [-]
+        (labels eroded in proportion to the module size: each side grows by
+        ``grow_px + grow_frac * min(w, h)``)
 
     Returns
     -------
@@ -160,8 +164,8 @@ def boxes_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: i
             continue
         cnt = max(contours, key=len).reshape(-1, 2).astype(np.float32) + np.float32([x, y])
         box = box_from_cv_rect(cv2.minAreaRect(cnt))
-        box = OrientedBox(box.center_px, (box.size_px[0] + 2 * grow_px, box.size_px[1] + 2 * grow_px),
-                          box.angle_rad)
+        g = grow_px + grow_frac * min(box.size_px)
+        box = OrientedBox(box.center_px, (box.size_px[0] + 2 * g, box.size_px[1] + 2 * g), box.angle_rad)
         out.append((box, cnt, float(scores[i])))
     return out
 

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from inspector.errors import WeightsError
-from inspector.types import Detections
+from inspector.types import Detections, ModuleDetection
 from inspector.vision.detector import StageClock, check_image
 from inspector.vision.postprocess import (boxes_from_mask, detection_from_box, map_box,
                                           mask_to_image_affine)
@@ -102,6 +102,8 @@ class UNetDetector:
     open_px : erosion/dilation radius at mask resolution [mask px]
     grow_px : rectangle growth per side at mask resolution [mask px]: the label erosion the
         net was trained with plus 0.5 px (a pixel-centre contour is half a pixel short)
+    grow_frac : further growth per side as a fraction of the rectangle's shorter side [-]
+        (for nets trained with labels eroded in proportion to the module size)
     min_area_px : smallest component kept [mask px^2]
     input_size, content_size : (w, h) override of the network input / content size [px]
     sha256 : expected digest when `weights` is given explicitly
@@ -114,7 +116,7 @@ class UNetDetector:
                  manifest: str | Path | None = None, threads: int = 2,
                  threshold: float | None = None, open_px: int | None = None,
                  grow_px: float | None = None, min_area_px: int | None = None,
-                 input_size: tuple[int, int] | None = None,
+                 grow_frac: float | None = None, input_size: tuple[int, int] | None = None,
                  content_size: tuple[int, int] | None = None, sha256: str | None = None,
                  keep_contours: bool = False) -> None:
         self.net = _SegNet(weights, model, manifest, threads, input_size, content_size, sha256)
@@ -123,11 +125,14 @@ class UNetDetector:
         self.open_px = int(open_px if open_px is not None else pp.get("open_px", 1))
         self.grow_px = float(grow_px if grow_px is not None else pp.get("grow_px", 0.5))
         self.min_area_px = int(min_area_px if min_area_px is not None else pp.get("min_area_px", 4))
+        self.grow_frac = float(grow_frac if grow_frac is not None else pp.get("grow_frac", 0.0))
         self.keep_contours = keep_contours
         if not 0.0 < self.threshold < 1.0:
             raise WeightsError(f"threshold = {self.threshold} must be in (0, 1)")
         if self.open_px < 0:
             raise WeightsError(f"open_px = {self.open_px} must be >= 0")
+        if not 0.0 <= self.grow_frac < 1.0:
+            raise WeightsError(f"grow_frac = {self.grow_frac} must be in [0, 1)")
 
     def probability(self, image_bgr: np.ndarray) -> np.ndarray:
         """Module probability on the net's output grid (content part only, no padding)."""
@@ -144,17 +149,29 @@ class UNetDetector:
         prob = self.net.infer(x)
         clock.lap("infer")
         ch, cw = self.net.content_in_mask(prob.shape)
-        prob = prob[:ch, :cw]
+        mods = self.modules_from_probability(prob[:ch, :cw], image_bgr.shape[:2])
+        clock.lap("post")
+        return Detections(mods, clock.done(), self.name)
+
+    def modules_from_probability(self, prob: np.ndarray, image_hw: tuple[int, int],
+                                 grow_px: float | None = None,
+                                 grow_frac: float | None = None) -> tuple[ModuleDetection, ...]:
+        """The post-processing alone: content probability map (see :meth:`probability`) ->
+        detections in pixels of an image of size `image_hw` (h, w).
+
+        `grow_px` / `grow_frac` override the detector's values (calibration after training).
+        """
         mask = (prob > self.threshold).astype(np.uint8)
-        affine = mask_to_image_affine((ch, cw), image_bgr.shape[:2])
+        affine = mask_to_image_affine(prob.shape[:2], image_hw)
+        g = self.grow_px if grow_px is None else grow_px
+        gf = self.grow_frac if grow_frac is None else grow_frac
         mods = []
-        for box, contour, score in boxes_from_mask(mask, prob, self.open_px, self.grow_px, self.min_area_px):
+        for box, contour, score in boxes_from_mask(mask, prob, self.open_px, g, self.min_area_px, gf):
             c_img = None
             if self.keep_contours:
                 c_img = contour * np.float32(affine[:2]) + np.float32(affine[2:])
             mods.append(detection_from_box(map_box(box, affine), score, c_img))
-        clock.lap("post")
-        return Detections(tuple(mods), clock.done(), self.name)
+        return tuple(mods)
 
 
 class PreSegmenter:
