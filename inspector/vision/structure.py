@@ -8,6 +8,7 @@ Pipeline (`infer_structure`), each step a pure function:
 2. `representative_size`: the box at the 75th size percentile (favours the large, near
    modules), measured along / across the flight direction.
 3. `size_filter`: drop boxes whose along/across extents diverge from the representative one
+   (`perspective_size_filter`: from a robust affine size model over the image instead)
    (optionally also from the size expected from the planned distance).
 4. `fit_lines`: sequential RANSAC on the (undistorted) box centres, residual 20 % of the
    representative height, deterministic for a seed; then the parallelism check.
@@ -39,6 +40,8 @@ class StructureParams:
     max_overlap : drop both detections of a pair overlapping by more than this fraction [-]
     size_percentile : percentile of the representative box [%]
     size_tol : accepted relative divergence of along/across extents from the representative [-]
+    size_model : "constant" (the paper: one representative size) or "affine" (the expected size
+        varies affinely over the image, fitted robustly: perspective in oblique views) [-]
     expected_size_px : optional (along, across) size expected from the planned distance [px]
     expected_size_tol : accepted relative divergence from expected_size_px [-]
     ransac_residual : RANSAC residual threshold as a fraction of the representative height [-]
@@ -55,6 +58,7 @@ class StructureParams:
     max_overlap: float = 0.2
     size_percentile: float = 75.0
     size_tol: float = 0.4
+    size_model: str = "affine"
     expected_size_px: tuple[float, float] | None = None
     expected_size_tol: float = 0.5
     ransac_residual: float = 0.2
@@ -224,6 +228,45 @@ def size_filter(extents_px: np.ndarray, rep: tuple[float, float], tol: float,
 
 
 # --------------------------------------------------------------------------- lines
+
+
+def perspective_size_filter(centres_px: np.ndarray, extents_px: np.ndarray, seed_ok: np.ndarray, tol: float,
+                            image_size: tuple[int, int], min_boxes: int = 8, iterations: int = 3) -> np.ndarray:
+    """Boolean mask: extents within `tol` (relative) of a size that varies affinely over the image.
+
+    In an oblique view (PPA2's far neighbouring rows, PPB's approach) the modules near the top
+    of the image are much smaller than those at the bottom, so a single representative size
+    drops whole far lines. The log of the along/across extents is fitted as an affine function
+    of the image position, starting from the boxes that pass the representative-size rule
+    (`seed_ok`) and refitted on the inliers; with fewer than `min_boxes` seeds the seed mask is
+    returned unchanged.
+
+    Parameters
+    ----------
+    centres_px : (N, 2) box centres [px]
+    extents_px : (N, 2) (along, across) extents [px]
+    seed_ok : (N,) mask of the representative-size rule
+    tol : accepted relative divergence [-]
+    image_size : (width, height) [px]
+    """
+    e = np.maximum(np.asarray(extents_px, float), 1e-6)
+    c = np.asarray(centres_px, float)
+    ok = np.asarray(seed_ok, bool).copy()
+    if ok.sum() < min_boxes:
+        return ok
+    w, h = image_size
+    x = np.stack([np.ones(len(c)), c[:, 0] / w - 0.5, c[:, 1] / h - 0.5], axis=1)
+    y = np.log(e)
+    for _ in range(iterations):
+        coef, *_ = np.linalg.lstsq(x[ok], y[ok], rcond=None)
+        rel = np.exp(y - x @ coef) - 1.0
+        new = (np.abs(rel) <= tol).all(axis=1)
+        if new.sum() < min_boxes:
+            break
+        if (new == ok).all():
+            break
+        ok = new
+    return ok
 
 
 def _tls_line(pts: np.ndarray, direction_hint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -433,12 +476,19 @@ def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
     fd = np.asarray(flight_dir_px, float)
     if fd.shape != (2,) or not np.isfinite(fd).all() or np.linalg.norm(fd) < 1e-9:
         raise ValueError(f"flight_dir_px = {flight_dir_px!r} must be a non-zero 2-vector")
+    if params.size_model not in ("constant", "affine"):
+        raise ValueError(f"size_model = {params.size_model!r} must be 'constant' or 'affine'")
     fd = fd / np.linalg.norm(fd)
     keep, dropped = border_and_overlap_filter(raw, cam.width, cam.height, params.border_margin_px, params.max_overlap)
     corners = np.array([raw[i].corners_px for i in keep], float).reshape(-1, 4, 2)
     ext = extents_along(corners, fd) if len(keep) else np.zeros((0, 2))
     rep = representative_size(ext, params.size_percentile)
     ok = size_filter(ext, rep, params.size_tol, params.expected_size_px, params.expected_size_tol) if len(keep) else np.zeros(0, bool)
+    if params.size_model == "affine" and len(keep):
+        ok = perspective_size_filter(corners.mean(axis=1), ext, ok, params.size_tol, (cam.width, cam.height))
+        if params.expected_size_px is not None:
+            x = np.asarray(params.expected_size_px, float)
+            ok &= (np.abs(ext - x) <= params.expected_size_tol * x).all(axis=1)
     dropped["size"] = int((~ok).sum())
     keep, corners, ext = keep[ok], corners[ok], ext[ok]
     dets = tuple(raw[i] for i in keep)
