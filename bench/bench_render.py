@@ -7,6 +7,7 @@ oblique inspection view (the paper's geometry: 12 m standoff, neighbouring rows 
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -55,7 +56,8 @@ def render_1080p(frames: int = 40) -> dict:
             "fps_median": round(1.0 / med, 1), "cpu_ms_median": round(1e3 * float(np.median(cpu)), 2),
             "fps_cpu_median": round(1.0 / float(np.median(cpu)), 1),
             "with_truth_ms_median": round(1e3 * float(np.median(with_truth)), 2),
-            "frames": frames, "threads": 1, "size": "1920x1080", "target_fps": 25}
+            "frames": frames, "threads": 1, "size": "1920x1080", "target_fps": 25,
+            "load_avg_1min": round(os.getloadavg()[0], 2)}
 
 
 BENCHMARKS = {"render_1080p": render_1080p}
