@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 import pytest
@@ -393,7 +395,10 @@ def test_drawn_scene_detection_and_corner_accuracy(style):
 
 
 # --------------------------------------------------------------------------- rendered scenes
+@functools.lru_cache(maxsize=None)
 def _rendered_case(name: str):
+    """Plant, renderer, camera, poses and module size of a front-view scene (cached: the
+    renderer is deterministic and read-only)."""
     from sitl.render import Renderer
     from sitl.world import Appearance, Lighting, World
 
@@ -433,6 +438,7 @@ def _score(det, ren, poses, frames, row=None):
 # ppb-like 97 %, ppa2-like 77 %, ppa1-like 82 % success (target of issue 4: 98 %); the median of
 # the per-module worst corner error is ~0.5 px (ppb, ppa2) and ~4 px (ppa1, 12 m). The bounds
 # below are regression guards at the measured level, not the target.
+@pytest.mark.slow
 @pytest.mark.parametrize("name,min_success,max_median_err", [("ppb", 0.93, 1.0), ("ppa2", 0.70, 1.0),
                                                              ("ppa1", 0.70, 5.0)])
 def test_rendered_views_success_and_corner_error(name, min_success, max_median_err):
@@ -444,6 +450,7 @@ def test_rendered_views_success_and_corner_error(name, min_success, max_median_e
     assert np.median(errs) <= max_median_err
 
 
+@pytest.mark.slow
 def test_rendered_logical_coordinates_follow_the_plant_grid():
     plant, ren, cam, poses, size = _rendered_case("ppb")
     det = EdgeDetector(cam, module_size_m=size)
@@ -481,6 +488,7 @@ def test_rendered_logical_coordinates_follow_the_plant_grid():
         assert tuple(res.vertex_rc[tl]) == d.logical_rc
 
 
+@pytest.mark.slow
 def test_presegmentation_mask_drops_the_neighbouring_rows():
     """With a row-area mask (the renderer's truth at 400x225 stands in for the pre-seg U-Net),
     only the inspected (largest, nearest) row is detected."""
@@ -558,6 +566,7 @@ def test_single_line_border_points_agree_with_the_vectorised_ones():
             assert np.allclose(got, want)
 
 
+@pytest.mark.slow
 def test_full_resolution_masks_are_accepted():
     plant, ren, cam, poses, size = _rendered_case("ppb")
     img, tr = ren.render_with_truth(poses[2], t_s=0.6, masks=True)
