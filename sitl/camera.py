@@ -14,8 +14,9 @@ Two state sources:
   GIMBAL_DEVICE_ATTITUDE_STATUS. The application's MAVSDK link is untouched.
 
 Camera behaviour: frames at `rate_hz` (wall clock, never faster than the renderer allows);
-capture time = the monotonic arrival time of the state sample the frame shows (so telemetry
-and frames share one clock); exposure = 2^EV with a slow auto-exposure wobble; motion blur
+capture time = the time of the state sample the frame shows on the application's monotonic
+clock (truth channel: its simulation time through the smallest delivery delay seen, like a
+hardware-synchronised camera; MAVLink: its arrival time), so telemetry and frames share one clock; exposure = 2^EV with a slow auto-exposure wobble; motion blur
 from the vehicle's velocity projected into the image over `exposure_s`; an extra delivery
 latency `latency_s` after rendering. `Frame.truth` (a `SimFrameTruth`) is for the recorder
 and evaluation only: the controller never hands it to the localizer.
@@ -73,11 +74,17 @@ class TruthStateSource:
         self.port = self.rx.port
 
     def latest(self) -> CameraState | None:
+        """The newest state, time-stamped like a hardware-synchronised camera: its simulation time
+        on the monotonic clock through the smallest delivery delay seen over the last ~256 samples
+        (arrival times jitter by up to ~0.3 s on a loaded machine, which would mis-time frames)."""
         s = self.rx.latest()
         if s is None:
             return None
+        hist = self.rx.history()[-256:]
+        off = min((h.received_monotonic_s - h.t_s for h in hist), default=s.received_monotonic_s - s.t_s)
+        t = min(s.t_s + off, s.received_monotonic_s)
         return CameraState(s.lat_deg, s.lon_deg, s.alt_m, np.asarray(s.vel_enu_m_s, float), s.gimbal_yaw_deg,
-                           s.gimbal_pitch_deg, s.gimbal_roll_deg, s.received_monotonic_s, s.t_s, s.camera_stalled)
+                           s.gimbal_pitch_deg, s.gimbal_roll_deg, t, s.t_s, s.camera_stalled)
 
     def truth_at(self, t_monotonic_s: float):
         """The raw TruthState nearest to a monotonic time (for the recorder)."""
@@ -95,10 +102,13 @@ class MavlinkStateSource:
 
     Parameters
     ----------
-    url : pymavlink connection string, e.g. ``udpin:0.0.0.0:14550``
+    url : pymavlink connection string, e.g. ``udpin:0.0.0.0:14550`` (PX4's GCS link sends there), or
+        ``udpout:127.0.0.1:18570+N`` (PX4 instance N's GCS port: PX4 answers to this link only, so
+        other PX4 instances on the machine cannot interfere)
+    system_id : only this MAVLink system's messages (None: the first system heard)
     """
 
-    def __init__(self, url: str = "udpin:0.0.0.0:14550") -> None:
+    def __init__(self, url: str = "udpin:0.0.0.0:14550", system_id: int | None = None) -> None:
         from pymavlink import mavutil
 
         try:
@@ -106,6 +116,7 @@ class MavlinkStateSource:
         except OSError as e:
             raise CameraError(f"sim camera: cannot open the MAVLink pose link {url}: {e}") from None
         self.url = url
+        self.system_id = system_id
         self._lock = threading.Lock()
         self._pos = None  # (lat, lon, alt, vel_enu, t)
         self._yaw_deg = math.nan
@@ -134,6 +145,10 @@ class MavlinkStateSource:
             except OSError:
                 continue
             if m is None:
+                continue
+            if self.system_id is None and m.get_type() == "GLOBAL_POSITION_INT":
+                self.system_id = m.get_srcSystem()
+            if m.get_srcSystem() != self.system_id:
                 continue
             t = time.monotonic()
             kind = m.get_type()

@@ -16,14 +16,15 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 # fault spec, words the events log must contain, outcome prefix expected
 CASES = {
-    "gnss_loss": ("gnss_off@3", ("GNSS lost",), "land"),
+    # the app lands after 5 s without GNSS, unless the autopilot's position-loss failsafe lands first
+    "gnss_loss": ("gnss_off@3", ("GNSS lost",), ("land", "autopilot: the autopilot left offboard: mode LAND")),
     "gnss_jump_5m": ("gnss_jump:5@3", ("FAULT gnss_jump",), None),
     "link_loss_3s": ("link_loss:3@3", ("no telemetry",), None),
     "camera_stall_2s": ("camera_stall:2@3", ("camera stalled",), None),
     "vision_loss": ("vision_loss:8@3", ("vision pose lost", "continuing the row on GNSS"), None),
     "app_stall_1s": ("app_stall:1@3", ("FAULT app_stall", "event loop stalled"), None),
     "gust_8m_s": ("gust:8@3", ("FAULT gust",), None),
-    "low_battery": ("battery_low@3", ("battery",), "rtl"),
+    "low_battery": ("battery_low@3", ("battery",), ("rtl", "autopilot: the autopilot left offboard: mode RETURN_TO_LAUNCH")),
 }
 
 
@@ -42,6 +43,7 @@ def test_fault_ends_safe_with_complete_run_folder(tmp_path, name):
         assert w in events, (w, events[-2500:])
     if outcome is not None:
         assert s["outcome"].startswith(outcome), s["outcome"]
+        assert s["success"] is False
         assert rc == 1  # the mission did not finish: not a success
     else:
         # the mission survives the fault: the row is finished and covered

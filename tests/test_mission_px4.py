@@ -1,6 +1,11 @@
 """The mission controller against real PX4 SITL (SIH) with the simulated camera rendering from
-the pose PX4 reports on its second MAVLink link (GCS port). Skipped, with the reason, where the
-PX4 binary is absent (../shared/px4-sitl or INSPECTOR_PX4_SITL)."""
+the pose PX4 reports on its GCS MAVLink link. Skipped, with the reason, where the PX4 binary is
+absent (../shared/px4-sitl or INSPECTOR_PX4_SITL).
+
+PX4 instance N (a free one is picked) streams its offboard/API link to 14540+N (MAVSDK here)
+and opens its GCS link on local port 18570+N (px4-rc.mavlink); the camera's pose link sends
+its heartbeat to that port (``udpout:127.0.0.1:18570+N``), so PX4 answers to it alone and
+other PX4 instances on the machine cannot feed it their poses."""
 
 from __future__ import annotations
 
@@ -11,10 +16,11 @@ import sys
 import pytest
 
 from sitl.px4 import Px4Home, Px4Sitl, px4_available
-from tests.mission_helpers import REPO, short_mission
+from tests.conftest import _pick_px4_instance
+from tests.mission_helpers import REPO, missing_files, short_mission
 
 OK, WHY = px4_available()
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900),
+pytestmark = [pytest.mark.slow, pytest.mark.px4, pytest.mark.timeout(900),
               pytest.mark.skipif(not OK, reason=WHY or "PX4 SITL not available")]
 
 
@@ -30,13 +36,18 @@ def test_fly_short_mission_on_px4_sitl_with_sim_camera(tmp_path):
     plant = load_plant(cfg.mission.plant)
     plan = planner_from_mission(cfg, plant).plan(cfg.mission.time)
     lon, lat, h = plant.frame.to_geodetic(np.asarray(plan.home_m, float))
-    instance = 3
+    instance = _pick_px4_instance()
+    out = tmp_path / "run"
     with Px4Sitl(tmp_path / "px4", instance=instance, home=Px4Home(float(lat), float(lon), float(h))) as px4:
-        out = tmp_path / "run"
         cmd = [sys.executable, "-m", "inspector.cli", "fly", str(mission), "--connect", px4.mavsdk_url,
-               "--camera", "sim", "--pose-link", "udpin:0.0.0.0:14550", "--headless", "--out", str(out)]
+               "--camera", "sim", "--pose-link", f"udpout:127.0.0.1:{18570 + instance}",
+               "--pose-sysid", str(px4.sysid), "--headless", "--out", str(out)]
         p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=800)
     s = json.loads((out / "summary.json").read_text())
     assert s["landed"] is True, (s["outcome"], p.stdout[-2000:], p.stderr[-2000:])
+    assert s["outcome"] == "completed", (s["outcome"], s["events_tail"])
     assert s["coverage"] >= 0.99, s
-    assert p.returncode == 0
+    assert s["modules_with_verified_patch"] >= 0.99 * s["modules_total"], s
+    assert s["setpoint_rate_hz"] >= 19.0 and s["setpoint_gap_p99_s"] <= 0.1, s
+    assert not missing_files(out), missing_files(out)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]

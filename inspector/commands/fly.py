@@ -23,6 +23,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", required=True, help="cv2 video URL / device index, or 'sim'")
     parser.add_argument("--pose-link", default="udpin:0.0.0.0:14550",
                         help="with --camera sim: pymavlink URL of the second MAVLink link the camera renders from")
+    parser.add_argument("--pose-sysid", type=int, default=None,
+                        help="with --camera sim: MAVLink system id of the vehicle on the pose link (default: first heard)")
     parser.add_argument("--headless", action="store_true", help="log lines instead of the live dashboard")
     parser.add_argument("--out", type=Path, help="run folder (default: <output.runs_dir>/<utc>-<name>)")
     parser.add_argument("--detector", choices=("unet", "yolo", "edge"), help="detector (default: the mission's)")
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     if args.camera == "sim":
         from sitl.camera import MavlinkStateSource, SimCamera, SimCameraParams
 
-        states = MavlinkStateSource(args.pose_link)
+        states = MavlinkStateSource(args.pose_link, args.pose_sysid)
         states.fixed_pitch_deg = plan.rows[0].gimbal_pitch_deg  # used only if the vehicle has no gimbal
         camera = SimCamera(world, cam, states, SimCameraParams(rate_hz=float(cfg.camera.processing_fps)),
                            seed=cfg.sim.seed)

@@ -368,6 +368,13 @@ class MissionController:
                     self.stats.offset_m.append((r.t_s - self.t0, *[float(v) for v in self.offset_now()]))
             if est.pose is not None:
                 self.stats.track_est_m.append((r.t_s - self.t0, *[float(v) for v in est.pose.position_m]))
+            fol = self.sh.follower
+            if fol is not None and r.cam_vehicle_m is not None:
+                # pace the row by the processed frames: at most max_move_per_frame_m per frame at the
+                # measured rate, and a stop ~3 frame-moves past the last processed frame if frames stop
+                mm = self.cfg.planner.max_move_per_frame_m
+                fol.speed_m_s = min(fol.track.speed_m_s, mm * max(self.sh.proc_fps, 0.5))
+                fol.s_limit_m = fol.track.progress_m(r.cam_vehicle_m + self.offset_now()) + 3.0 * mm
             self.sh.last_result = r
             if self.sh.results is not None:
                 if self.sh.results.full():
@@ -663,16 +670,17 @@ class MissionController:
         if speed < rp.speed_m_s - 1e-3:
             self.event(f"row speed {speed:.2f} m/s (planned {rp.speed_m_s:.2f}): processing at {self.sh.proc_fps:.1f} fps",
                        logging.WARNING)
-        track = RowTrack(track.start_m, track.end_m, rp.yaw_deg, rp.gimbal_pitch_deg, speed)
+        track = RowTrack(track.start_m, track.end_m, rp.yaw_deg, rp.gimbal_pitch_deg, rp.speed_m_s)
         cam_model = self.cam_vehicle_now() + self.offset_now()
         sh.follower = RowFollower(track, self.gp, s0_m=max(0.0, min(track.progress_m(cam_model), track.length_m)))
-        self._limiter.max_rate_m_s = speed + 1.0
+        sh.follower.speed_m_s = speed  # follows the measured processing rate from here on
+        self._limiter.max_rate_m_s = rp.speed_m_s + 1.0
         self._limiter.reset(self._limiter._last)
         sh.inspecting = True
         sh.save_patches = True
         self.monitor.set_vision_required(True)
         try:
-            timeout = self.p.row_timeout_factor * track.length_m / max(speed, 0.05) + 30.0
+            timeout = self.p.row_timeout_factor * track.length_m / max(speed, 0.3) + 30.0
             ok = await self._wait(lambda: sh.follower.done(self.cam_vehicle_now() + self.offset_now()), timeout,
                                   f"end of row {rp.row}")
         finally:

@@ -139,6 +139,8 @@ class RowFollower:
     The carrot advances at the planned speed (accelerating at max_accel) but waits when the
     vehicle's estimated progress lags by more than max_lead_m, so a hold (vision loss) or a gust
     cannot make the setpoint run away. `hold()` freezes the carrot where the vehicle is.
+    `speed_m_s` may be lowered while flying (slow processing) and `s_limit_m` paces the carrot
+    by the processed frames: it brakes to a stop there until the next frame moves the limit.
     """
 
     def __init__(self, track: RowTrack, params: GuidanceParams, s0_m: float = 0.0) -> None:
@@ -148,6 +150,8 @@ class RowFollower:
         self.v_carrot_m_s = 0.0
         self._t_s: float | None = None
         self.holding = False
+        self.speed_m_s = float(track.speed_m_s)  # along-row speed, may be lowered while flying [m/s]
+        self.s_limit_m = math.inf  # the carrot brakes to stop here (paced by the processed frames) [m]
 
     def hold(self, holding: bool) -> None:
         self.holding = holding
@@ -163,7 +167,9 @@ class RowFollower:
         self._t_s = t_s
         tr, p = self.track, self.params
         progress = tr.progress_m(cam_model_m) if cam_model_m is not None else None
-        target_v = 0.0 if self.holding else tr.speed_m_s
+        target_v = 0.0 if self.holding else min(tr.speed_m_s, self.speed_m_s)
+        if math.isfinite(self.s_limit_m):
+            target_v = min(target_v, math.sqrt(max(0.0, 2.0 * p.max_accel_m_s2 * (self.s_limit_m - self.s_carrot_m))))
         if progress is not None:
             # brake so the lead over the vehicle never exceeds max_lead_m
             slack = p.max_lead_m - (self.s_carrot_m - progress)
@@ -173,7 +179,10 @@ class RowFollower:
         target_v = min(target_v, math.sqrt(max(0.0, 2.0 * p.max_accel_m_s2 * remaining)))
         dv = np.clip(target_v - self.v_carrot_m_s, -p.max_accel_m_s2 * dt, p.max_accel_m_s2 * dt)
         self.v_carrot_m_s = max(0.0, self.v_carrot_m_s + dv)
-        self.s_carrot_m = min(tr.length_m, self.s_carrot_m + self.v_carrot_m_s * dt)
+        s_new = min(tr.length_m, self.s_carrot_m + self.v_carrot_m_s * dt)
+        if math.isfinite(self.s_limit_m):
+            s_new = min(s_new, max(self.s_carrot_m, self.s_limit_m))
+        self.s_carrot_m = s_new
         return tr.point_at(self.s_carrot_m), tr.axis * self.v_carrot_m_s
 
     def done(self, cam_model_m: np.ndarray | None) -> bool:

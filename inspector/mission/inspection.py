@@ -30,7 +30,10 @@ from inspector.estimation.localizer import Localizer, LocalizerParams, PoseEstim
 from inspector.mission.planner import RowPlan, row_geometry
 from inspector.plant import Plant
 from inspector.types import Detections, Pose
+from inspector.vision.anchors import AnchorParams
 from inspector.vision.association import AssociationParams, Associator
+
+MISSION_END_MODULE_DIST = 0.22  # see FramePipeline.anchor_params
 from inspector.vision.patches import PatchParams, PatchStore, module_patch
 
 
@@ -206,6 +209,10 @@ class FramePipeline:
         self.n_frames = 0
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
+        # bench-end test of the anchors: on rendered PPA1 frames with the U-Net, the patch beyond a true
+        # row end keeps a histogram distance of 0.23-0.33 from the modules while the next module of an
+        # interior one is at 0.09-0.23 (p99); the anchors' default 0.3 rejected every end
+        self.anchor_params = AnchorParams(end_module_dist=MISSION_END_MODULE_DIST)
         self.reanchor_gap_s = 1.0  # frame gaps longer than this may reset the tracks [s]
         self.reanchor_move_cols = 0.35  # ... when the camera moved more than this many columns [-]
         self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
@@ -219,7 +226,7 @@ class FramePipeline:
         """New associator and filter for the row (the association is per row)."""
         self.row = rp.row
         self._assoc_params = AssociationParams(direction=rp.direction, init=init)
-        self.associator = Associator(self.plant, self.cam, rp.row, self._assoc_params)
+        self.associator = self._new_associator(self._assoc_params)
         self._anchored = False
         self._last_t_s = None
         self._ref = None
@@ -232,6 +239,9 @@ class FramePipeline:
 
         self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc)
         self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
+
+    def _new_associator(self, params: AssociationParams) -> Associator:
+        return Associator(self.plant, self.cam, self.row, params, anchor_params=self.anchor_params)
 
     def _moved_since(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """ENU displacement of the vehicle from t0 to t1 integrated from the telemetry velocity [m]."""
@@ -256,8 +266,7 @@ class FramePipeline:
             if moved is None or float(np.linalg.norm(moved[:2])) > self.reanchor_move_cols * self._col_m:
                 # the LK tracks cannot bridge this (on the periodic rows they would carry the ids to the
                 # neighbouring columns): drop them and re-anchor below
-                self.associator = Associator(self.plant, self.cam, self.row,
-                                             dataclasses.replace(self._assoc_params, init="any"))
+                self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="any"))
                 note = (f"no frame for {gap_s:.1f} s (camera moved "
                         f"{'?' if moved is None else f'{np.linalg.norm(moved[:2]):.2f}'} m): tracks dropped")
         est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
