@@ -116,3 +116,61 @@ def test_bad_params_rejected(world):
     plant, cam = world
     with pytest.raises(ValueError, match="direction"):
         Associator(plant, cam, 1, AssociationParams(direction=0))
+
+
+# ---------------------------------------------------------------------------------------------
+# rendered replicas (sitl renderer) through `replay_flight` with the truth pseudo-detector;
+# figures computed by tests/replica_acceptance.py (issue 5's acceptance numbers)
+
+@pytest.fixture(scope="module")
+def replicas(tmp_path_factory):
+    """Short replicas, rendered once per module: PPB's oblique approach to the bench end
+    (20 frames) and PPA2's first 45 frames (a neighbouring row's bench gap from frame 33)."""
+    from sitl.dataset import make_flight
+
+    root = tmp_path_factory.mktemp("replicas")
+    return {"ppb": make_flight("ppb", root / "ppb", frames=20, progress=False),
+            "ppa2": make_flight("ppa2", root / "ppa2", frames=45, progress=False)}
+
+
+def _replay(flight, out, **kw):
+    from inspector.replay import ReplayOptions, replay_flight
+    from tests.replica_acceptance import acceptance
+
+    replay_flight(flight, out, ReplayOptions(detector="truth", **kw))
+    return acceptance(out, flight)
+
+
+@pytest.mark.slow
+def test_ppb_replica_association_starts_at_the_oblique_bench_end(replicas, tmp_path):
+    # PPB starts looking obliquely at the row end: the lines converge (perspective) and the end
+    # column is slanted; before the vanishing-point parallelism check and the slanted column
+    # check the association only started ~22 frames in
+    for name, kw in (("clean", {}), ("noisy", dict(truth_noise_px=1.0, truth_drop_rate=0.05, truth_fp_per_frame=0.5,
+                                                    truth_seed=3))):
+        r = _replay(replicas["ppb"], tmp_path / name, **kw)
+        assert r["assoc_first_frame"] is not None and r["assoc_first_frame"] <= 3, (name, r)
+        assert r["end_latency"] and r["end_latency"][0] is not None and r["end_latency"][0] <= 3, (name, r)
+        assert r["id_checked"] > 300, (name, r)
+        assert r["id_accuracy"] >= 0.999, (name, r["wrong_examples"])
+        assert r["neighbour_frames"] == 0, (name, r)
+
+
+@pytest.mark.slow
+def test_ppa2_replica_gaps_of_the_neighbouring_row_and_ids(replicas, tmp_path):
+    # truth/gaps.csv lists every fully visible gap of every row; in these frames it is row 2's
+    # (the inspected row is 1), found visually and labelled through this frame's PnP pose
+    r = _replay(replicas["ppa2"], tmp_path / "clean")
+    assert r["gap_possible_other"] >= 10, r
+    # at most the first listed frame is missed: there the module beyond the gap is within the
+    # structure's 1 px border margin (so not "seen across"); the 120-frame replica gives 150/151
+    assert r["gap_possible_other"] - r["gap_found_other"] <= 1, r
+    assert r["gap_false"] <= 2, r
+    assert r["end_latency"] and r["end_latency"][0] is not None and r["end_latency"][0] <= 3, r
+    assert r["id_checked"] > 1000 and r["id_accuracy"] >= 0.999, r["wrong_examples"]
+    assert r["neighbour_frames"] == 0, r
+    # degraded detector: 1 px corner noise, 5 % drops, 0.5 false boxes per frame
+    r = _replay(replicas["ppa2"], tmp_path / "noisy", truth_noise_px=1.0, truth_drop_rate=0.05,
+                truth_fp_per_frame=0.5, truth_seed=3)
+    assert r["gap_possible_other"] - r["gap_found_other"] <= 2, r
+    assert r["id_accuracy"] >= 0.999 and r["neighbour_frames"] == 0, r

@@ -197,8 +197,10 @@ def _sweep(ratios: np.ndarray, seed_i: int, seed_k: int, chain: RowChain, sgn: i
 
 
 def _best_step(r: float, k: int, chain: RowChain, sgn: int) -> int:
+    """Columns n (>= 1) whose model spacing from column k best explains the width ratio r; up to
+    round(r) + 2 columns, so a weak detector's long holes are bridged."""
     best, err = 1, float("inf")
-    for n in (1, 2, 3, 4):
+    for n in range(1, max(4, int(round(r)) + 2) + 1):
         e = abs(chain.step_ratio(k, n, sgn) - r) if 0 <= k < len(chain) else abs(n * 1.0 - r)
         if not np.isfinite(e):
             e = abs(n * 1.02 - r) + 0.5  # beyond the row: plain pitch, penalised
