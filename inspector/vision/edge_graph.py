@@ -49,38 +49,7 @@ def border_points(lines: np.ndarray, width: int, height: int) -> tuple[np.ndarra
     p0, p1 : (N, 2) the two border points of each line [px] (NaN where it misses the image)
     ok : (N,) bool, the line crosses the image
     """
-    l = normalize_lines(lines)
-    n = len(l)
-    xmax, ymax = float(width - 1), float(height - 1)
-    cand = np.full((n, 4, 2), np.nan)
-    a, b, c = l[:, 0], l[:, 1], l[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k, x in enumerate((0.0, xmax)):  # vertical borders: v = -(a x + c) / b
-            y = -(a * x + c) / b
-            cand[:, k] = np.stack([np.full(n, x), y], axis=1)
-        for k, y in enumerate((0.0, ymax)):  # horizontal borders: u = -(b y + c) / a
-            x = -(b * y + c) / a
-            cand[:, 2 + k] = np.stack([x, np.full(n, y)], axis=1)
-    eps = 1e-6
-    inside = (
-        np.isfinite(cand).all(axis=2)
-        & (cand[..., 0] >= -eps) & (cand[..., 0] <= xmax + eps)
-        & (cand[..., 1] >= -eps) & (cand[..., 1] <= ymax + eps)
-    )
-    p0 = np.full((n, 2), np.nan)
-    p1 = np.full((n, 2), np.nan)
-    ok = np.zeros(n, bool)
-    for i in range(n):
-        pts = cand[i][inside[i]]
-        if len(pts) < 2:
-            continue
-        # the two most distant candidates (corners can appear twice)
-        d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-        j, k = np.unravel_index(np.argmax(d), d.shape)
-        if d[j, k] < 1e-9:
-            continue
-        p0[i], p1[i], ok[i] = pts[j], pts[k], True
-    return p0, p1, ok
+    return border_points_many(normalize_lines(lines), width, height)
 
 
 def refine_lines(lines: np.ndarray, pts_px: np.ndarray, band_px: float,
@@ -132,58 +101,125 @@ def refine_lines(lines: np.ndarray, pts_px: np.ndarray, band_px: float,
     return l, count
 
 
+def border_points_many(lines: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`border_points` without the per-line loop (vectorised; same results).
+
+    Returns p0, p1 (N, 2) and ok (N,), like :func:`border_points`.
+    """
+    l = np.asarray(lines, float).reshape(-1, 3)
+    n = len(l)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool)
+    xmax, ymax = float(width - 1), float(height - 1)
+    a, b, c = l[:, 0], l[:, 1], l[:, 2]
+    cand = np.full((n, 4, 2), np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k, x in enumerate((0.0, xmax)):
+            cand[:, k, 0], cand[:, k, 1] = x, np.where(np.abs(b) > 1e-12, -(a * x + c) / b, np.nan)
+        for k, y in enumerate((0.0, ymax)):
+            cand[:, 2 + k, 0], cand[:, 2 + k, 1] = np.where(np.abs(a) > 1e-12, -(b * y + c) / a, np.nan), y
+    eps = 1e-6
+    inside = (np.isfinite(cand).all(axis=2) & (cand[..., 0] >= -eps) & (cand[..., 0] <= xmax + eps)
+              & (cand[..., 1] >= -eps) & (cand[..., 1] <= ymax + eps))
+    cz = np.where(inside[..., None], cand, np.nan)
+    d = np.linalg.norm(cz[:, :, None] - cz[:, None], axis=3)  # (N, 4, 4), NaN for outside points
+    d = np.where(np.isfinite(d), d, -1.0)
+    flat = np.argmax(d.reshape(n, 16), axis=1)
+    j, k = flat // 4, flat % 4
+    best = d.reshape(n, 16)[np.arange(n), flat]
+    ok = best >= 1e-9
+    p0 = np.where(ok[:, None], cand[np.arange(n), j], np.nan)
+    p1 = np.where(ok[:, None], cand[np.arange(n), k], np.nan)
+    return p0, p1, ok
+
+
+def sample_segments(p0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every <= 1 px on many segments at once.
+
+    Segment i gets ``ceil(|p1 - p0|) + 1`` samples from p0 to p1 (both included), as
+    ``np.linspace`` would.
+
+    Returns
+    -------
+    idx : (S,) segment index of each sample; pts : (S, 2) sample points [px];
+    start : (N + 1,) offsets of each segment's samples in idx/pts
+    """
+    p0 = np.asarray(p0, float).reshape(-1, 2)
+    p1 = np.asarray(p1, float).reshape(-1, 2)
+    seg = p1 - p0
+    cnt = np.ceil(np.hypot(seg[:, 0], seg[:, 1])).astype(np.int64) + 1
+    start = np.concatenate([[0], np.cumsum(cnt)])
+    idx = np.repeat(np.arange(len(p0)), cnt)
+    k = np.arange(start[-1]) - start[idx]
+    t = k / np.maximum(cnt[idx] - 1, 1)
+    return idx, p0[idx] + t[:, None] * seg[idx], start
+
+
 def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
                         extents: np.ndarray | None = None, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_lines` on an edge image: the pixels are gathered by walking along each line.
 
     At every 1 px step along the line (its image crossing, or its segment extended by band_px)
     the edge pixels at perpendicular offsets -band..band are collected; the line is refitted
-    (TLS) to them. Cost grows with the line length, not with the number of edge pixels.
+    (TLS) to them. Cost grows with the line length, not with the number of edge pixels. All
+    lines are processed together (one gather per iteration, per-line moments by bincount);
+    a line with fewer than 5 pixels keeps its last fit and is not refitted again.
     """
     l = normalize_lines(lines).copy()
     h, w = edge_map.shape
-    count = np.zeros(len(l), int)
+    n = len(l)
+    count = np.zeros(n, int)
+    if n == 0:
+        return l, count
     offs = np.arange(-np.ceil(band_px), np.ceil(band_px) + 1)
-    for i in range(len(l)):
-        for _ in range(iterations):
-            if extents is not None:
-                p0, p1 = np.asarray(extents[i], float)
-                d = p1 - p0
-                ln = float(np.linalg.norm(d))
-                if ln < 1e-9:
-                    break
-                d /= ln
-                n_ = l[i, :2]
-                # project the segment ends onto the current line, extend by band_px
-                p0 = p0 - (p0 @ n_ + l[i, 2]) * n_ - band_px * d
-                p1 = p1 - (p1 @ n_ + l[i, 2]) * n_ + band_px * d
-            else:
-                bp = border_points_1(l[i], w, h)
-                if bp is None:
-                    break
-                p0, p1 = bp
-            seg = p1 - p0
-            n_s = int(np.ceil(np.linalg.norm(seg))) + 1
-            t = np.linspace(0.0, 1.0, n_s)
-            base = p0[None] + t[:, None] * seg[None]
-            q = base[:, None, :] + offs[None, :, None] * l[i, None, None, :2]
-            u = np.rint(q[..., 0]).astype(np.int64).ravel()
-            v = np.rint(q[..., 1]).astype(np.int64).ravel()
-            inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            u, v = u[inside], v[inside]
-            hit = edge_map[v, u] > 0
-            key = np.unique(v[hit] * w + u[hit])  # each edge pixel once
-            sel = np.column_stack([key % w, key // w]).astype(float)
-            sel = sel[np.abs(sel @ l[i, :2] + l[i, 2]) < band_px]
-            if len(sel) < 5:
-                break
-            c = sel.mean(axis=0)
-            _, _, vt = np.linalg.svd(sel - c, full_matrices=False)
-            nrm = vt[1]
-            if nrm @ l[i, :2] < 0:
-                nrm = -nrm
-            l[i] = [nrm[0], nrm[1], -float(nrm @ c)]
-            count[i] = len(sel)
+    active = np.ones(n, bool)
+    ext = None if extents is None else np.asarray(extents, float).reshape(-1, 2, 2)
+    for _ in range(iterations):
+        if ext is not None:
+            p0, p1 = ext[:, 0].copy(), ext[:, 1].copy()
+            d = p1 - p0
+            ln = np.hypot(d[:, 0], d[:, 1])
+            active &= ln >= 1e-9
+            d = d / np.maximum(ln, 1e-9)[:, None]
+            nrm = l[:, :2]
+            p0 = p0 - ((p0 * nrm).sum(1) + l[:, 2])[:, None] * nrm - band_px * d
+            p1 = p1 - ((p1 * nrm).sum(1) + l[:, 2])[:, None] * nrm + band_px * d
+        else:
+            p0, p1, ok = border_points_many(l, w, h)
+            active &= ok
+        ids = np.flatnonzero(active)
+        if len(ids) == 0:
+            break
+        sidx, base, _ = sample_segments(p0[ids], p1[ids])
+        li = ids[sidx]
+        q = base[:, None, :] + offs[None, :, None] * l[li, None, :2]  # (S, K, 2)
+        u = np.rint(q[..., 0]).astype(np.int64).ravel()
+        v = np.rint(q[..., 1]).astype(np.int64).ravel()
+        li = np.repeat(li, len(offs))
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, li = u[inside], v[inside], li[inside]
+        hit = edge_map[v, u] > 0
+        key = np.unique((li[hit] * h + v[hit]) * w + u[hit])  # each edge pixel once per line
+        li, pix = key // (w * h), key % (w * h)
+        x, y = (pix % w).astype(float), (pix // w).astype(float)
+        keep = np.abs(x * l[li, 0] + y * l[li, 1] + l[li, 2]) < band_px
+        li, x, y = li[keep], x[keep], y[keep]
+        cnt = np.bincount(li, minlength=n).astype(float)
+        fit = active & (cnt >= 5)
+        active &= fit
+        if not fit.any():
+            break
+        c = np.maximum(cnt, 1.0)
+        mx, my = np.bincount(li, x, n) / c, np.bincount(li, y, n) / c
+        dx, dy = x - mx[li], y - my[li]
+        sxx, syy, sxy = np.bincount(li, dx * dx, n), np.bincount(li, dy * dy, n), np.bincount(li, dx * dy, n)
+        phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of the largest spread
+        nx, ny = -np.sin(phi), np.cos(phi)
+        flip = nx * l[:, 0] + ny * l[:, 1] < 0
+        nx, ny = np.where(flip, -nx, nx), np.where(flip, -ny, ny)
+        new = np.column_stack([nx, ny, -(nx * mx + ny * my)])
+        l[fit] = new[fit]
+        count[fit] = cnt[fit].astype(int)
     return l, count
 
 
@@ -300,6 +336,31 @@ def _split_by_gaps(labels: np.ndarray, extents: np.ndarray, max_gap_px: float) -
     return out
 
 
+def _cut_linkage(z: np.ndarray, n: int, max_distance: float) -> np.ndarray:
+    """Flat clusters of a linkage matrix cut at a distance (``fcluster(criterion="distance")``).
+
+    With a monotonic linkage (complete linkage is), the clusters are the unions made by the
+    merges of height <= max_distance; labels are numbered 0.. in order of each cluster's
+    smallest member.
+    """
+    parent = np.arange(2 * n - 1)
+    for k in range(n - 1):
+        if z[k, 2] > max_distance:
+            break  # merges are sorted by height
+        parent[int(z[k, 0])] = parent[int(z[k, 1])] = n + k
+    root = parent.copy()
+    while True:  # path compression, all at once
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    _, labels = np.unique(root[:n], return_inverse=True)
+    first = np.full(labels.max() + 1, n)
+    np.minimum.at(first, labels, np.arange(n))
+    rank = np.argsort(np.argsort(first))
+    return rank[labels]
+
+
 def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: int,
                   max_distance_px: float, extents: np.ndarray | None = None,
                   max_gap_px: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -319,7 +380,7 @@ def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: in
     cluster_weight : (M,) summed weights of the members
     labels : (N,) cluster index of every input line
     """
-    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.cluster.hierarchy import linkage
     from scipy.spatial.distance import squareform
 
     l = normalize_lines(lines)
@@ -330,7 +391,7 @@ def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: in
         return l.copy(), w.copy(), np.zeros(1, int)
     d = hausdorff_line_distance(l, width, height) if extents is None else hausdorff_segment_distance(l, extents)
     z = linkage(squareform(d, checks=False), method="complete")
-    labels = fcluster(z, t=max_distance_px, criterion="distance") - 1
+    labels = _cut_linkage(z, len(l), max_distance_px)
     if extents is not None:
         labels = _split_by_gaps(labels, np.asarray(extents, float).reshape(-1, 2, 2), max_gap_px)
     m = labels.max() + 1
@@ -695,76 +756,77 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
                     alive[i0 if wtl[i0] < wtl[i1] else i1, j] = False
     ok_px = dist_px <= near_px
 
-    def line_profile(line: np.ndarray):
-        """Cumulative support along a whole line, sampled at 1 px of its parameter t."""
-        bp = border_points_1(line, w, h)
-        if bp is None:
-            return None
-        d = np.array([-line[1], line[0]])
-        t0, t1 = sorted((float(bp[0] @ d), float(bp[1] @ d)))
-        ts = np.arange(np.floor(t0), np.ceil(t1) + 1.0)
-        foot = -line[2] * line[:2]  # the point of the line closest to the origin
-        q = foot[None] + ts[:, None] * d[None]
-        u = np.clip(np.rint(q[:, 0]).astype(int), 0, w - 1)
-        v = np.clip(np.rint(q[:, 1]).astype(int), 0, h - 1)
-        return ts[0], np.concatenate([[0], np.cumsum(ok_px[v, u])])
+    # cumulative support along every whole line, sampled at 1 px of its parameter t (all lines
+    # at once: one gather, one cumsum; line k's samples start at offset start[k])
+    def profiles(lines: np.ndarray):
+        p0, p1, ok = border_points_many(lines, w, h)
+        d = np.column_stack([-lines[:, 1], lines[:, 0]])
+        ta, tb = (p0 * d).sum(axis=1), (p1 * d).sum(axis=1)
+        t_lo = np.where(ok, np.floor(np.minimum(ta, tb)), 0.0)
+        n_s = np.where(ok, (np.ceil(np.maximum(ta, tb)) - t_lo).astype(np.int64) + 1, 0)
+        start = np.concatenate([[0], np.cumsum(n_s)])
+        li = np.repeat(np.arange(len(lines)), n_s)
+        ts = t_lo[li] + (np.arange(start[-1]) - start[li])
+        foot = -lines[:, 2:3] * lines[:, :2]  # the point of each line closest to the origin
+        q = foot[li] + ts[:, None] * d[li]
+        u = np.clip(np.rint(q[:, 0]).astype(np.int64), 0, w - 1)
+        v = np.clip(np.rint(q[:, 1]).astype(np.int64), 0, h - 1)
+        cs = np.concatenate([[0], np.cumsum(ok_px[v, u])])
+        return t_lo, n_s, start, cs, ok
 
-    prof_long = [line_profile(long_lines[i]) for i in range(la)]
-    prof_short = [line_profile(short_lines[j]) for j in range(lb)]
+    prof_long = profiles(long_lines)
+    prof_short = profiles(short_lines)
 
-    def support(a: tuple[int, int], b: tuple[int, int]) -> float:
-        if a[0] == b[0]:
-            prof, ta, tb = prof_long[a[0]], t_long[a], t_long[b]
-        else:
-            prof, ta, tb = prof_short[a[1]], t_short[a], t_short[b]
-        if prof is None:
-            return 0.0
-        t_start, cs = prof
-        i0, i1 = sorted((int(round(ta - t_start)), int(round(tb - t_start))))
-        i0, i1 = max(i0, 0), min(i1, len(cs) - 2)
-        if i1 <= i0:
-            return 0.0
-        return float(cs[i1 + 1] - cs[i0]) / (i1 + 1 - i0)
+    def support_many(prof, line_idx: np.ndarray, ta: np.ndarray, tb: np.ndarray) -> np.ndarray:
+        t_lo, n_s, start, cs, ok = prof
+        a = np.rint(ta - t_lo[line_idx]).astype(np.int64)
+        b = np.rint(tb - t_lo[line_idx]).astype(np.int64)
+        i0 = np.maximum(np.minimum(a, b), 0)
+        i1 = np.minimum(np.maximum(a, b), n_s[line_idx] - 1)
+        good = ok[line_idx] & (i1 > i0)
+        s0 = start[line_idx]
+        num = cs[np.where(good, s0 + i1 + 1, 0)] - cs[np.where(good, s0 + i0, 0)]
+        return np.where(good, num / np.maximum(i1 + 1 - i0, 1), 0.0)
 
-    def edges_of(alive_mask: np.ndarray) -> list[tuple[tuple[int, int], tuple[int, int], float]]:
-        out = []
-        for i in range(la):  # along long lines
-            js = np.flatnonzero(alive_mask[i])
-            js = js[np.argsort(t_long[i, js])]
-            for j0, j1 in zip(js[:-1], js[1:]):
-                s = support((i, j0), (i, j1))
-                if s >= min_support:
-                    out.append(((i, j0), (i, j1), s))
-        for j in range(lb):  # along short lines
-            is_ = np.flatnonzero(alive_mask[:, j])
-            is_ = is_[np.argsort(t_short[is_, j])]
-            for i0, i1 in zip(is_[:-1], is_[1:]):
-                s = support((i0, j), (i1, j))
-                if s >= min_support:
-                    out.append(((i0, j), (i1, j), s))
-        return out
+    def consecutive(alive_mask: np.ndarray, t: np.ndarray):
+        """Consecutive alive vertices along each row of (alive_mask, t): (row, col_a, col_b)."""
+        order = np.argsort(np.where(alive_mask, t, np.inf), axis=1, kind="stable")
+        al = np.take_along_axis(alive_mask, order, axis=1)
+        valid = al[:, :-1] & al[:, 1:]
+        r, k = np.nonzero(valid)
+        return r, order[r, k], order[r, k + 1]
+
+    def edges_of(alive_mask: np.ndarray):
+        """Supported edges: (A endpoints (E, 2), B endpoints (E, 2), support (E,)), long first."""
+        i, j0, j1 = consecutive(alive_mask, t_long)
+        s_l = support_many(prof_long, i, t_long[i, j0], t_long[i, j1])
+        j, i0, i1 = consecutive(alive_mask.T, t_short.T)
+        s_s = support_many(prof_short, j, t_short[i0, j], t_short[i1, j])
+        kl, ks = s_l >= min_support, s_s >= min_support
+        a = np.concatenate([np.column_stack([i[kl], j0[kl]]), np.column_stack([i0[ks], j[ks]])])
+        b = np.concatenate([np.column_stack([i[kl], j1[kl]]), np.column_stack([i1[ks], j[ks]])])
+        is_long = np.concatenate([np.ones(kl.sum(), bool), np.zeros(ks.sum(), bool)])
+        return a.astype(int), b.astype(int), np.concatenate([s_l[kl], s_s[ks]]), is_long
 
     for _ in range(max_rounds):
-        edges = edges_of(alive)
+        ea, eb, es, el = edges_of(alive)
         on_long = np.zeros_like(alive)
         on_short = np.zeros_like(alive)
-        for a, b, _s in edges:
-            if a[0] == b[0]:
-                on_long[a] = on_long[b] = True
-            else:
-                on_short[a] = on_short[b] = True
+        on_long[ea[el, 0], ea[el, 1]] = on_long[eb[el, 0], eb[el, 1]] = True
+        on_short[ea[~el, 0], ea[~el, 1]] = on_short[eb[~el, 0], eb[~el, 1]] = True
         new_alive = alive & on_long & on_short
         if np.array_equal(new_alive, alive):
             break
         alive = new_alive
     else:
-        edges = edges_of(alive)
+        ea, eb, es, el = edges_of(alive)
     ids = -np.ones((la, lb), int)
     vl = np.argwhere(alive)
     ids[vl[:, 0], vl[:, 1]] = np.arange(len(vl))
-    e = [(ids[a], ids[b], s) for a, b, s in edges if ids[a] >= 0 and ids[b] >= 0]
-    edges_arr = np.array([[min(x, y), max(x, y)] for x, y, _ in e], int).reshape(-1, 2)
-    sup = np.array([s for _, _, s in e], float)
+    ia, ib = ids[ea[:, 0], ea[:, 1]], ids[eb[:, 0], eb[:, 1]]
+    keep = (ia >= 0) & (ib >= 0)
+    edges_arr = np.column_stack([np.minimum(ia, ib), np.maximum(ia, ib)])[keep].reshape(-1, 2)
+    sup = es[keep].astype(float)
     return LineGraph(pts[vl[:, 0], vl[:, 1]].reshape(-1, 2), vl.astype(int), edges_arr, sup)
 
 
