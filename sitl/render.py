@@ -10,12 +10,15 @@ How it works (per frame):
 3. Benches, far to near (painter's order handles occlusion): each bench is its own tilted plane.
    It is split into chunks of a few module columns; each chunk's pre-rendered texture (cells,
    busbars, bright aluminium frames, dark inter-module gaps; a mip level chosen from the chunk's
-   depth) is warped by the exact plane-to-canvas homography into the chunk's bounding box.
+   depth) is warped by the exact plane-to-canvas homography (in bands clipped to the chunk's
+   quad, replicated border) and copied in under the quad's rasterised outline, the same outline
+   the bench mask of the truth uses.
 4. Sun glare: a blob around the direction of the specular reflection -r, r = 2(n.s)n - s, added
    on module pixels only.
 5. Lens distortion: ``cv2.remap`` with maps precomputed once (distorted pixel -> canvas pixel by
    iterative undistortion), so projected corners (``inspector.camera.project_points``) coincide
-   with the rendered edges.
+   with the rendered edges; done in bands of 16 rows (`remap_banded`: same pixels, the source
+   rows stay in the cache).
 6. Optional motion blur, then exposure and vignetting in one multiply, then sensor noise from a
    precomputed tile at a per-frame offset (seeded by the renderer seed and ``t_s``).
 
