@@ -118,6 +118,27 @@ def test_bad_params_rejected(world):
         Associator(plant, cam, 1, AssociationParams(direction=0))
 
 
+
+def test_bench_end_init_needs_the_predicted_pose_to_agree(world):
+    # a weak detector's first detection of a line looks like a row end; the model end column
+    # projected with the predicted pose must be within init_max_offset_m of the detected end
+    from inspector.types import Pose
+
+    plant, cam = world
+    poses = scenes.flight_poses(plant, 1, -8.0, 0.33, 6, standoff_m=16, wobble_deg=0.0)
+    axis = plant.row_axis(1)
+    for shift_m, expect_init in ((0.0, True), (2.0, True), (10.0, False)):
+        assoc = Associator(plant, cam, 1, AssociationParams(init="end"))
+        rng = np.random.default_rng(0)
+        inited = False
+        for k, pose in enumerate(poses):
+            tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+            dets = scenes.detections_from_truth(tf, rng, noise_px=0.5, drop_p=0.0, n_false=0, cam=cam)
+            pred = Pose(pose.r_world_from_cam, pose.position_m + shift_m * axis)
+            a = assoc.update(k, k / 3.0, dets, scenes.render(plant, cam, pose, seed=k), pred)
+            inited |= a.status != "uninitialised"
+        assert inited == expect_init, shift_m
+
 # ---------------------------------------------------------------------------------------------
 # rendered replicas (sitl renderer) through `replay_flight` with the truth pseudo-detector;
 # figures computed by tests/replica_acceptance.py (issue 5's acceptance numbers)

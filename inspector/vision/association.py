@@ -51,7 +51,9 @@ class AssociationParams:
         "center" or "corner";
     max_shift : largest correction (columns) accepted at a gap re-check [-];
     lost_frames : frames without any identified detection before re-initialisation [-];
-    repair_residual_gain : a repair needs PnP residual <= this x the current residual [-]."""
+    repair_residual_gain : a repair needs PnP residual <= this x the current residual [-];
+    init_max_offset_m : a bench end initialises only within this distance along the row of the
+        model end projected with the predicted pose (GNSS + model offset budget) [m]."""
 
     direction: int = 1
     col_dir_px: tuple[float, float] = (1.0, 0.0)
@@ -60,6 +62,7 @@ class AssociationParams:
     max_shift: int = 3
     lost_frames: int = 10
     repair_residual_gain: float = 0.7
+    init_max_offset_m: float = 6.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -451,6 +454,8 @@ class Associator:
                 if e.row_group != gi:
                     continue
                 k = (0 if sgn > 0 else n - 1) if e.side == "start" else (n - 1 if sgn > 0 else 0)
+                if pose is not None and not self._end_consistent(s, e, k, pose):
+                    continue
                 for li, i in e.members:
                     if li in seeds:
                         seeds[li].append((i, k))
@@ -477,6 +482,21 @@ class Associator:
                             seeds[li] += [(a, ka), (b, kb)] if sgn > 0 else [(a, kb), (b, ka)]
                     return seeds
         return seeds
+
+    def _end_consistent(self, s: Structure, e, k: int, pose: Pose) -> bool:
+        """Whether a detected row end agrees with the model end column k projected with the
+        predicted (GNSS/Kalman) pose: within `init_max_offset_m` along the row, converted to
+        image columns with the end modules' own pitch. A weak detector's first detection of a
+        line looks like an end (nothing detected beyond it); the model says where the end is."""
+        idx = [self.chain.module_index(l, k) for l in range(self.chain.n_lines)]
+        idx = [i for i in idx if i >= 0]
+        uv, depth = project_points(self.cam, pose, self.plant.centers_m[idx])
+        if not (depth > 0).all():
+            return False
+        det = np.array([s.detections[s.lines[li].members[i]].center_px for li, i in e.members], float)
+        w = float(np.median([s.extents_px[s.lines[li].members[i], 0] for li, i in e.members]))
+        off_cols = abs(float((det.mean(axis=0) - uv.mean(axis=0)) @ s.lines[e.members[0][0]].direction)) / max(w, 1e-6)
+        return off_cols * self.chain.width_m <= self.p.init_max_offset_m
 
     def _gap_check(self, s: Structure, gi: int, anchors: Anchors, k_of: dict) -> int:
         """Shift (columns) that moves the confirmed gaps onto model bench boundaries (0 if fine)."""
