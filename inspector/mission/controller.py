@@ -201,6 +201,7 @@ class MissionController:
         self._row_metrics: RowGeometryMetrics | None = None
         self._stall_until = 0.0
         self._implausible = 0
+        self._fixed_mount = False  # the vehicle has no gimbal: camera angles from the plan and the heading
         pipeline.max_offset_m = params.max_offset_m
         pipeline.tel_history = self.tel_hist
 
@@ -224,9 +225,11 @@ class MissionController:
         L = self.vehicle.latest
         if math.isnan(L.t_position_s):
             return None
+        g = (L.gimbal_roll_deg, L.gimbal_pitch_deg, L.gimbal_yaw_deg)
+        if self._fixed_mount and not math.isfinite(L.gimbal_pitch_deg):
+            g = (0.0, self.sh.gimbal_pitch_deg, L.yaw_deg)
         return TelemetrySample(L.t_position_s, L.lat_deg, L.lon_deg, L.abs_alt_m, L.vn_m_s, L.ve_m_s, L.vd_m_s,
-                               L.roll_deg, L.pitch_deg, L.yaw_deg, L.gimbal_roll_deg, L.gimbal_pitch_deg,
-                               L.gimbal_yaw_deg)
+                               L.roll_deg, L.pitch_deg, L.yaw_deg, *g)
 
     def cam_vehicle_now(self) -> np.ndarray | None:
         """Camera position in the plant frame as the vehicle's GNSS/INS reports it [m]."""
@@ -616,6 +619,10 @@ class MissionController:
             await v.set_gimbal(rp.gimbal_pitch_deg, 0.0)
         except VehicleError as e:
             self.event(f"gimbal command failed: {e}", logging.WARNING)
+            if "no gimbal" in str(e) and not self._fixed_mount:
+                self._fixed_mount = True
+                self.event(f"no gimbal: the camera is taken as a fixed mount at the planned pitch "
+                           f"{rp.gimbal_pitch_deg:.1f} deg, heading = vehicle yaw", logging.WARNING)
         cur = self.cam_vehicle_now() + self.offset_now()
         if anchor[2] > cur[2] + 0.5:  # climb first, then cross
             if not await self._goto(np.array([cur[0], cur[1], anchor[2]]), self.cfg.planner.transit_speed_m_s,

@@ -213,6 +213,8 @@ class FramePipeline:
         # row end keeps a histogram distance of 0.23-0.33 from the modules while the next module of an
         # interior one is at 0.09-0.23 (p99); the anchors' default 0.3 rejected every end
         self.anchor_params = AnchorParams(end_module_dist=MISSION_END_MODULE_DIST)
+        self.reanchor_rejected_n = 4  # this many rejected PnP poses in a row drop the tracks [-]
+        self._n_rejected = 0
         self.reanchor_gap_s = 1.0  # frame gaps longer than this may reset the tracks [s]
         self.reanchor_move_cols = 0.35  # ... when the camera moved more than this many columns [-]
         self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
@@ -230,6 +232,7 @@ class FramePipeline:
         self._anchored = False
         self._last_t_s = None
         self._ref = None
+        self._n_rejected = 0
         self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
 
         def assoc(frame, t_s, dets, image, pred):
@@ -239,6 +242,13 @@ class FramePipeline:
 
         self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc)
         self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
+
+    def _drop_tracks(self) -> None:
+        """A fresh associator after the anchor: it re-initialises at a bench end by itself, anywhere
+        else from the dead-reckoned pose (`seed_association_from_pose`). Not at gaps: on rendered
+        PPA1 frames the associator's gap initialisation gave one line ids two columns off."""
+        self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="end"))
+        self._n_rejected = 0
 
     def _new_associator(self, params: AssociationParams) -> Associator:
         return Associator(self.plant, self.cam, self.row, params, anchor_params=self.anchor_params)
@@ -266,11 +276,16 @@ class FramePipeline:
             if moved is None or float(np.linalg.norm(moved[:2])) > self.reanchor_move_cols * self._col_m:
                 # the LK tracks cannot bridge this (on the periodic rows they would carry the ids to the
                 # neighbouring columns): drop them and re-anchor below
-                self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="any"))
+                self._drop_tracks()
                 note = (f"no frame for {gap_s:.1f} s (camera moved "
                         f"{'?' if moved is None else f'{np.linalg.norm(moved[:2]):.2f}'} m): tracks dropped")
+        elif self._anchored and self.associator.initialised and self._n_rejected >= self.reanchor_rejected_n:
+            # the filter keeps rejecting what the association gives: its ids are wrong; start again
+            note = f"{self._n_rejected} PnP poses in a row rejected: tracks dropped"
+            self._drop_tracks()
         est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
         a = self.last_association
+        self._n_rejected = self._n_rejected + 1 if est.status == "rejected" else 0
         if a is not None and self.associator.initialised:
             self._anchored = True
             if est.status == "pnp" and est.pose is not None:
