@@ -100,3 +100,25 @@ def test_dead_reckoning_integrates_velocity_not_position():
     assert d is not None
     np.testing.assert_allclose(d, [0.5 * 1.5, 0.8 * 1.5, -0.1 * 3.0], atol=0.02)
     assert h.displacement_enu_m(90.0, 101.0) is None  # the history does not reach back that far
+
+
+def test_pose_assignment_exposes_shifted_ids(world):
+    """What the mission does after repeated PnP rejections: the ids of the tracks are compared
+    with the ones the (dead-reckoned) pose gives; an injected 2-column shift disagrees everywhere."""
+    from inspector.mission.inspection import pose_assignment
+
+    plant, cam = world
+    poses = scenes.flight_poses(plant, 1, -8.0, 0.33, 4, standoff_m=16)
+    assoc = Associator(plant, cam, 1, AssociationParams(direction=1, init="end"))
+    rng = np.random.default_rng(2)
+    for k, pose in enumerate(poses):
+        tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+        dets = scenes.detections_from_truth(tf, rng, noise_px=1.0, cam=cam)
+        a = assoc.update(k, k / 3.0, dets, scenes.render(plant, cam, pose, seed=k), None)
+    assert assoc.initialised
+    truth_ok = pose_assignment(assoc, a, poses[-1])
+    common = [t for t in truth_ok if t in assoc.track_k]
+    assert len(common) >= 8 and all(assoc.track_k[t] == truth_ok[t] for t in common)
+    assoc.shift_ids(2)
+    assert all(assoc.track_k[t] != truth_ok[t] for t in common)
+    assert all(assoc.track_k[t][1] - truth_ok[t][1] == 2 for t in common)

@@ -279,10 +279,6 @@ class FramePipeline:
                 self._drop_tracks()
                 note = (f"no frame for {gap_s:.1f} s (camera moved "
                         f"{'?' if moved is None else f'{np.linalg.norm(moved[:2]):.2f}'} m): tracks dropped")
-        elif self._anchored and self.associator.initialised and self._n_rejected >= self.reanchor_rejected_n:
-            # the filter keeps rejecting what the association gives: its ids are wrong; start again
-            note = f"{self._n_rejected} PnP poses in a row rejected: tracks dropped"
-            self._drop_tracks()
         est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
         a = self.last_association
         self._n_rejected = self._n_rejected + 1 if est.status == "rejected" else 0
@@ -290,6 +286,23 @@ class FramePipeline:
             self._anchored = True
             if est.status == "pnp" and est.pose is not None:
                 self._ref = (frame.t_s, est.pose)
+            if self._n_rejected >= self.reanchor_rejected_n and self._ref is not None:
+                # the filter keeps rejecting what the association gives: check its ids against the
+                # dead-reckoned pose and replace them where they disagree
+                d = self._moved_since(self._ref[0], frame.t_s)
+                if d is not None:
+                    pose = Pose(est.pose.r_world_from_cam if est.pose is not None else self._ref[1].r_world_from_cam,
+                                self._ref[1].position_m + d)
+                    assign = pose_assignment(self.associator, a, pose)
+                    cur = self.associator.track_k
+                    common = [t for t in assign if t in cur]
+                    wrong = sum(1 for t in common if cur[t] != assign[t])
+                    if common and wrong > 0.5 * len(common):
+                        self.associator.track_k = dict(assign)
+                        self.n_reanchors += 1
+                        note = (f"{self._n_rejected} PnP poses in a row rejected and {wrong}/{len(common)} ids "
+                                f"disagree with the dead-reckoned pose: ids replaced ({len(assign)} modules)")
+                    self._n_rejected = 0
         elif a is not None and self._anchored and est.pose is not None:
             # tracking lost after the anchor: ids from the model projected with the pose dead-reckoned
             # from the last accepted vision pose (GNSS velocity; immune to GNSS position jumps)
@@ -363,68 +376,75 @@ class FramePipeline:
 def seed_association_from_pose(associator: Associator, association, pose: Pose, max_frac: float = 0.3,
                                min_modules: int = 4) -> int:
     """Re-anchor an uninitialised associator: ids of this frame's tracks from the model projected
-    with a predicted pose.
-
-    Every detection is matched to the nearest projected module centre of the inspected row. The
-    seed is accepted only when it is unambiguous: at least `min_modules` detections lie within
-    `max_frac` of the projected column spacing of a module (each module used once), and they
-    cover at least half of the detections near the row. The tracks then carry the ids from the
-    next frame on (the associator's own propagation and gap re-checks apply).
-
-    Parameters
-    ----------
-    associator : the Associator (not initialised)
-    association : its Association of this frame (detections with track ids)
-    pose : predicted T_world_from_cam in the plant frame
-    max_frac : acceptance radius as a fraction of the projected column spacing [-]
-    min_modules : fewest matched detections [-]
+    with a predicted pose (`pose_assignment`). The tracks then carry the ids from the next frame
+    on (the associator's own propagation and gap re-checks apply).
 
     Returns
     -------
     int : the number of tracks seeded (0: not re-anchored)
+    """
+    if associator.initialised:
+        return 0
+    assign = pose_assignment(associator, association, pose, max_frac, min_modules)
+    if not assign:
+        return 0
+    associator.track_k.update(assign)
+    associator.initialised = True
+    return len(assign)
+
+
+def pose_assignment(associator: Associator, association, pose: Pose, max_frac: float = 0.3,
+                    min_modules: int = 4) -> dict[int, tuple[int, int]]:
+    """Track id -> (row line, chain column) of this frame's detections from the model projected
+    with a pose; {} when that is ambiguous.
+
+    Every detection is matched to the nearest projected module centre of the inspected row. The
+    result is accepted only when it is unambiguous: at least `min_modules` detections lie within
+    `max_frac` of the projected column spacing of a module (each module used once), and they
+    cover at least half of the detections near the row.
+
+    Parameters
+    ----------
+    associator : the row's Associator (its chain, plant and camera)
+    association : its Association of this frame (detections with track ids)
+    pose : T_world_from_cam in the plant frame (predicted / dead-reckoned)
+    max_frac : acceptance radius as a fraction of the projected column spacing [-]
+    min_modules : fewest matched detections [-]
     """
     from inspector.camera import project_points
 
     ch = associator.chain
     cells = [(l, k, ch.module_index(l, k)) for l in range(ch.n_lines) for k in range(len(ch))
              if ch.module_index(l, k) >= 0]
-    if not cells or associator.initialised:
-        return 0
-    plant = associator.plant
-    uv, depth = project_points(associator.cam, pose, plant.centers_m[[c[2] for c in cells]])
+    if not cells:
+        return {}
+    uv, depth = project_points(associator.cam, pose, associator.plant.centers_m[[c[2] for c in cells]])
     ok = depth > 0
     if ok.sum() < 2:
-        return 0
-    # projected column spacing near the image centre [px]
-    k_arr = np.array([c[1] for c in cells])
-    l_arr = np.array([c[0] for c in cells])
-    steps = [np.linalg.norm(uv[i] - uv[j]) for i in range(len(cells)) for j in (i + 1,)
-             if j < len(cells) and ok[i] and ok[j] and l_arr[i] == l_arr[j] and k_arr[j] == k_arr[i] + 1]
+        return {}
+    # projected column spacing [px] (median over neighbouring columns in view)
+    steps = [float(np.linalg.norm(uv[i] - uv[i + 1])) for i in range(len(cells) - 1)
+             if ok[i] and ok[i + 1] and cells[i][0] == cells[i + 1][0] and cells[i + 1][1] == cells[i][1] + 1]
     if not steps:
-        return 0
+        return {}
     spacing = float(np.median(steps))
-    radius = max_frac * spacing
     dets = [x for x in association.detections if x.track_id >= 0]
     if not dets:
-        return 0
+        return {}
     c = np.array([np.asarray(x.detection.center_px, float) for x in dets])
     d = np.linalg.norm(c[:, None, :] - uv[None, :, :], axis=2)
     d[:, ~ok] = np.inf
     j = np.argmin(d, axis=1)
     dmin = d[np.arange(len(dets)), j]
-    near = dmin < 1.0 * spacing  # detections of the inspected row (neighbour rows are far)
-    good = dmin < radius
+    near = dmin < spacing  # detections of the inspected row (neighbour rows are far)
+    good = dmin < max_frac * spacing
     used: dict[int, int] = {}
     for i in np.argsort(dmin):
         if good[i] and int(j[i]) not in used:
             used[int(j[i])] = int(i)
     if len(used) < min_modules or len(used) < 0.5 * max(int(near.sum()), 1):
-        return 0
-    for cj, i in used.items():
-        l, k, _ = cells[cj]
-        associator.track_k[int(dets[i].track_id)] = (int(l), int(k))
-    associator.initialised = True
-    return len(used)
+        return {}
+    return {int(dets[i].track_id): (int(cells[cj][0]), int(cells[cj][1])) for cj, i in used.items()}
 
 
 # --------------------------------------------------------------------------- anchor confirmation
