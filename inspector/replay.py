@@ -294,10 +294,12 @@ def weights_available(name: str, weights_dir: Path | None = None) -> tuple[bool,
         return False, str(e)
 
 
-def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, det_section) -> tuple[Callable, dict]:
+def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, det_section,
+                   edge_kwargs: dict | None = None) -> tuple[Callable, dict]:
     """(detect(frame, image) -> Detections, weights sha256 by model) for the chosen method.
 
     `cam` is the camera of the images the detector gets (the cropped one with --crop).
+    `edge_kwargs`: extra EdgeDetector arguments (module_size_m, preset) for the edge method.
     """
     from inspector.vision.detector import make_detector
 
@@ -334,7 +336,8 @@ def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, d
         shas["preseg"] = info
         pre = PreSegmenter(manifest=None if wdir is None else Path(wdir) / "manifest.toml", threads=options.threads)
         mask_fn = pre.mask
-    det = make_detector("edge", camera=cam, mask_fn=mask_fn, max_dim_px=det_section.edge_max_dim_px)
+    det = make_detector("edge", camera=cam, mask_fn=mask_fn, max_dim_px=det_section.edge_max_dim_px,
+                        **(edge_kwargs or {}))
     return (lambda frame, image: det.detect(image)), shas
 
 
@@ -422,7 +425,10 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
     direction = flight_direction(plant, row, vel)
     secs, cfg_toml = _config_sections(options.config)
     pipe_cam = cropped_camera(cam, crop_roi(cam.width, cam.height, options.crop)) if options.crop > 0 else cam
-    detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"])
+    m0 = plant.modules[int(plant.row_modules(row)[0])]  # the edge method's aspect/corner model
+    edge_kwargs = {"module_size_m": (float(m0.width_m), float(m0.height_m)),
+                   "preset": "thermal" if flight.meta.get("camera") == "thermal" else "rgb"}
+    detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"], edge_kwargs)
     pipe = ReplayPipeline(plant, cam, row, direction, detect, options, secs)
 
     out = Path(out_dir)

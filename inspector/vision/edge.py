@@ -96,6 +96,9 @@ class EdgeParams:
     mask_dilate_px : growth of the pre-segmentation mask before masking edges [px]
     ridge_kernel_px, ridge_rel, ridge_reach_px : frame-band evidence (:func:`frame_ridge_masks`):
         1D top-hat length [px] (1 disables), relative threshold [-], mask growth [px]
+    ridge_polarity : "bright" (RGB: the aluminium frames are thin bright bands, white top-hat)
+        or "dark" (thermal, white-hot palette: frames and gaps are cooler, thin dark bands,
+        black top-hat)
     module_size_m : (width along the row, height along the slope) of a module [m], or None to
         output the raw graph cells; with it, each cell is mapped to the module's own corners:
         a side shared with a neighbour lies on the centre of the dark gap (moved inward by
@@ -103,6 +106,10 @@ class EdgeParams:
         on both flanks (moved outward by frame_width_m / 2); the shift is projective (the cell
         homography), so it is exact for a planar module
     frame_width_m, module_gap_m : aluminium frame width and gap between modules [m]
+    outer_frame_frac : where an outer (unshared) cell side lies inside the module, in frame
+        widths from the module edge: 0.5 = the frame centre (RGB: Canny sees both flanks of
+        the bright frame), 1.0 = the frame's inner edge (thermal: the warm cells against the
+        cool frame are the only strong step; the frame-to-ground step is weak) [-]
     """
 
     max_dim_px: int = 800
@@ -142,9 +149,11 @@ class EdgeParams:
     ridge_kernel_px: int = 7
     ridge_rel: float = 0.35
     ridge_reach_px: int = 2
+    ridge_polarity: str = "bright"
     module_size_m: tuple[float, float] | None = (0.992, 1.956)
     frame_width_m: float = 0.035
     module_gap_m: float = 0.02
+    outer_frame_frac: float = 0.5
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -182,6 +191,28 @@ class EdgeParams:
             bad("module_size_m", "must be (width_m, height_m) > 0 or None")
         if self.frame_width_m < 0 or self.module_gap_m < 0:
             bad("frame_width_m", "frame width and module gap must be >= 0")
+        if self.ridge_polarity not in ("bright", "dark"):
+            bad("ridge_polarity", 'must be "bright" or "dark"')
+        if not 0 <= self.outer_frame_frac <= 2:
+            bad("outer_frame_frac", "must be in [0, 2] frame widths")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "EdgeParams":
+        """A named parameter set (:data:`EDGE_PRESETS`: "rgb", "thermal") with overrides."""
+        if name not in EDGE_PRESETS:
+            raise ConfigError(f"edge preset {name!r}: unknown (known: {sorted(EDGE_PRESETS)})")
+        unknown = set(overrides) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"edge: unknown parameter(s) {sorted(unknown)}")
+        return cls(**{**EDGE_PRESETS[name], **overrides})
+
+
+# Named parameter sets. "thermal": 8-bit white-hot view of the 640x512 radiometric camera
+# (modules warm and bright, frames and gaps cool and dark); measured in docs/edge_method.md.
+EDGE_PRESETS: dict[str, dict] = {
+    "rgb": {},
+    "thermal": {"ridge_kernel_px": 1, "ridge_polarity": "dark", "outer_frame_frac": 1.0, "long_weight_min": 60},
+}
 
 
 # --------------------------------------------------------------------------- 1. rectify
@@ -381,7 +412,7 @@ def split_edges(shape: tuple[int, int], v: np.ndarray, u: np.ndarray, ang: np.nd
 
 
 def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: float,
-                      reach_px: int) -> tuple[np.ndarray, np.ndarray]:
+                      reach_px: int, polarity: str = "bright") -> tuple[np.ndarray, np.ndarray]:
     """Where the image has thin bright bands: module frames (and frame-gap-frame bands).
 
     A white top-hat with a 1D kernel across each family (vertical kernel for the near-
@@ -389,7 +420,8 @@ def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: 
     narrower than the kernel and not to steps (cell-to-cell shading) or wide areas. The
     threshold is relative (``rel`` x the 99.5th percentile of the response), so light and dark
     module types are treated alike. The masks are grown by ``reach_px`` to cover the two Canny
-    flanks of a band.
+    flanks of a band. With ``polarity="dark"`` the black top-hat finds thin dark bands instead
+    (thermal frames and gaps).
 
     Returns
     -------
@@ -400,7 +432,8 @@ def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: 
     k_across_short = (kernel_px, 1) if horizontal_rows else (1, kernel_px)
     out = []
     for ks in (k_across_long, k_across_short):
-        th = cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, ks))
+        op = cv2.MORPH_TOPHAT if polarity == "bright" else cv2.MORPH_BLACKHAT
+        th = cv2.morphologyEx(gray, op, cv2.getStructuringElement(cv2.MORPH_RECT, ks))
         level = max(float(np.percentile(th[::2, ::2], 99.5)) * rel, 8.0)
         m = np.where(th > level, np.uint8(255), np.uint8(0))
         if reach_px > 0:
@@ -409,9 +442,9 @@ def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: 
     return out[0], out[1]
 
 
-def frame_ridge_filter(gray, long_map, short_map, normal_rad, kernel_px, rel, reach_px):
-    """Keep only the edge pixels next to bright frame bands (see frame_ridge_masks)."""
-    lm, sm = frame_ridge_masks(gray, normal_rad, kernel_px, rel, reach_px)
+def frame_ridge_filter(gray, long_map, short_map, normal_rad, kernel_px, rel, reach_px, polarity="bright"):
+    """Keep only the edge pixels next to thin frame bands (see frame_ridge_masks)."""
+    lm, sm = frame_ridge_masks(gray, normal_rad, kernel_px, rel, reach_px, polarity)
     return cv2.bitwise_and(long_map, lm), cv2.bitwise_and(short_map, sm)
 
 
@@ -566,13 +599,17 @@ class EdgeDetector:
     params : :class:`EdgeParams` (or keyword overrides through ``**overrides``)
     mask_fn : optional pre-segmentation, image BGR (H, W, 3) uint8 -> uint8 mask of PV area of
         any size (e.g. the 400x225 pre-segmentation U-Net); None disables it
+    preset : optional named parameter set of :data:`EDGE_PRESETS` ("rgb", "thermal"), the base
+        that ``**overrides`` modify (instead of ``params``)
     """
 
     name = "edge"
 
     def __init__(self, camera: CameraModel | None = None, params: EdgeParams | None = None,
-                 mask_fn: MaskFn | None = None, **overrides) -> None:
-        base = params or EdgeParams()
+                 mask_fn: MaskFn | None = None, preset: str | None = None, **overrides) -> None:
+        if params is not None and preset is not None:
+            raise ConfigError(f"edge: give params or preset={preset!r}, not both")
+        base = params or (EdgeParams.preset(preset) if preset is not None else EdgeParams())
         if overrides:
             unknown = set(overrides) - set(EdgeParams.__dataclass_fields__)
             if unknown:
@@ -677,7 +714,7 @@ class EdgeDetector:
         long_map, short_map = split_edges(edges.shape, ev, eu, ang, normal, band)
         if p.ridge_kernel_px > 1:
             long_map, short_map = frame_ridge_filter(blurred, long_map, short_map, normal, p.ridge_kernel_px,
-                                                     p.ridge_rel, p.ridge_reach_px)
+                                                     p.ridge_rel, p.ridge_reach_px, p.ridge_polarity)
         th_res = np.radians(p.hough_theta_deg)
         lo_t, hi_t = normal - band, normal + band
         theta_range = (lo_t, hi_t) if lo_t >= 0 and hi_t <= np.pi else None
@@ -751,7 +788,8 @@ class EdgeDetector:
             graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w)
         rc, comp = eg.logical_coordinates(cells)
         if p.module_size_m is not None and quads:
-            quads = module_corners_from_cells(cells, quads, p.module_size_m, p.frame_width_m, p.module_gap_m)
+            quads = module_corners_from_cells(cells, quads, p.module_size_m, p.frame_width_m, p.module_gap_m,
+                                              p.outer_frame_frac)
         clock.lap("graph")
 
         # output in distorted full-resolution pixels
@@ -816,7 +854,8 @@ def _merge(lines: np.ndarray, weights: np.ndarray, w: int, h: int, dist_px: floa
     return cl, cw, _cluster_extents(cl, ext, lab)
 
 
-def module_corners_from_cells(cells, quads, module_size_m, frame_width_m: float, module_gap_m: float) -> list:
+def module_corners_from_cells(cells, quads, module_size_m, frame_width_m: float, module_gap_m: float,
+                              outer_frame_frac: float = 0.5) -> list:
     """Graph cells -> module corners (see EdgeParams.module_size_m), working pixels.
 
     Each side moves by a fraction of the module (inward +gap/2 where a neighbouring cell shares
@@ -829,7 +868,7 @@ def module_corners_from_cells(cells, quads, module_size_m, frame_width_m: float,
     keys_tb = {(c[1], c[3], c[0]) for c in cells}  # (left, right, top)
     keys_bt = {(c[1], c[3], c[2]) for c in cells}  # (left, right, bottom)
     unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], np.float32)
-    inner, outer = 0.5 * module_gap_m, -0.5 * frame_width_m
+    inner, outer = 0.5 * module_gap_m, -outer_frame_frac * frame_width_m
     out = []
     for (lt, sl, lb, sr), q in zip(cells, quads):
         d_left = inner if (lt, lb, sl) in keys_rl else outer
