@@ -787,6 +787,28 @@ def _vec(v) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
+def transit_legs(rows: Sequence[RowPlan], home_m, speed_m_s: float) -> list[TransitLeg]:
+    """The legs between the inspected rows: take-off climb to the first anchor view point,
+    row end -> next anchor, and the return (level flight to above home, then descent)."""
+    home = np.asarray(home_m, float)
+    legs: list[TransitLeg] = []
+
+    def leg(kind, pts, to_row):
+        pts = [np.asarray(q, float) for q in pts]
+        dist = float(sum(np.linalg.norm(b - a) for a, b in zip(pts[:-1], pts[1:])))
+        return TransitLeg(kind, tuple(_vec(q) for q in pts), dist, dist / speed_m_s, to_row)
+
+    if not rows:
+        return legs
+    s0 = np.asarray(rows[0].anchor_view_m)
+    legs.append(leg("takeoff", [home, [home[0], home[1], s0[2]], s0], rows[0].row))
+    for a, b in zip(rows[:-1], rows[1:]):
+        legs.append(leg("row", [a.end_m, b.anchor_view_m], b.row))
+    e = np.asarray(rows[-1].end_m)
+    legs.append(leg("return", [e, [home[0], home[1], e[2]], home], None))
+    return legs
+
+
 def default_home_m(plant: Plant, clearance_m: float = 15.0) -> np.ndarray:
     """A take-off point clear of the modules: `clearance_m` in front of the front-most row's
     middle (on the side the modules face), at the height of that row's lowest module corner [m]."""
@@ -889,26 +911,6 @@ class Planner:
             module_size_px=(float(size[0]), float(size[1])), standoff_binding=str(c.binding[k]),
             length_m=length, duration_s=length / speed, t_start_s=float(t_start_s))
 
-    def _legs(self, rows: Sequence[RowPlan]) -> list[TransitLeg]:
-        v = self.params.transit_speed_m_s
-        home = self.home_m
-        legs = []
-
-        def leg(kind, pts, to_row):
-            pts = [np.asarray(q, float) for q in pts]
-            dist = float(sum(np.linalg.norm(b - a) for a, b in zip(pts[:-1], pts[1:])))
-            return TransitLeg(kind, tuple(_vec(q) for q in pts), dist, dist / v, to_row)
-
-        if not rows:
-            return legs
-        s0 = np.asarray(rows[0].anchor_view_m)
-        legs.append(leg("takeoff", [home, [home[0], home[1], s0[2]], s0], rows[0].row))
-        for a, b in zip(rows[:-1], rows[1:]):
-            legs.append(leg("row", [a.end_m, b.anchor_view_m], b.row))
-        e = np.asarray(rows[-1].end_m)
-        legs.append(leg("return", [e, [home[0], home[1], e[2]], home], None))
-        return legs
-
     def plan(self, when: datetime) -> Plan:
         """Plan the mission for a start at `when` (timezone-aware). Refused rows are listed in
         `Plan.refusals` with reasons; `Plan.ok` tells whether everything can be flown."""
@@ -961,7 +963,7 @@ class Planner:
             t += rp.duration_s
             prev = rp
 
-        legs = self._legs(rows_out)
+        legs = transit_legs(rows_out, self.home_m, self.params.transit_speed_m_s)
         insp = float(sum(r.length_m for r in rows_out))
         trans = float(sum(leg.distance_m for leg in legs))
         dur = float(sum(r.duration_s for r in rows_out) + sum(leg.duration_s for leg in legs))

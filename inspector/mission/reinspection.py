@@ -61,6 +61,7 @@ from inspector.mission.planner import (
     TransitLeg,
     evaluate_viewpoint,
     order_rows,
+    transit_legs,
 )
 from inspector.mission.sun import angle_between_deg
 from inspector.plant import Plant
@@ -718,7 +719,7 @@ class ReinspectionPlanner:
             row_plans.append(self._segment_row_plan(base_rp, seg, run, direction))
             pos = end
 
-        legs = self._legs(row_plans, home)
+        legs = transit_legs(row_plans, home, self.params.transit_speed_m_s)
         insp = float(sum(s.length_m for s in segments))
         trans = float(sum(leg.distance_m for leg in legs))
         dur = float(sum(s.duration_s for s in segments) + sum(leg.duration_s for leg in legs))
@@ -741,24 +742,6 @@ class ReinspectionPlanner:
                        anchor_type=seg.anchor_type, anchor_bench=b_start, anchor_col=col,
                        anchor_module_ids=tuple(ids), direction=direction, length_m=seg.length_m,
                        duration_s=seg.duration_s, t_start_s=seg.t_start_s)
-
-    def _legs(self, rows: Sequence[RowPlan], home: np.ndarray) -> list[TransitLeg]:
-        v = self.params.transit_speed_m_s
-        legs = []
-
-        def leg(kind, pts, to_row):
-            d = _dist(pts)
-            return TransitLeg(kind, tuple(_vec(q) for q in pts), d, d / v, to_row)
-
-        if not rows:
-            return legs
-        s0 = np.asarray(rows[0].anchor_view_m)
-        legs.append(leg("takeoff", [home, [home[0], home[1], s0[2]], s0], rows[0].row))
-        for a, b in zip(rows[:-1], rows[1:]):
-            legs.append(leg("row", [a.end_m, b.anchor_view_m], b.row))
-        e = np.asarray(rows[-1].end_m)
-        legs.append(leg("return", [e, [home[0], home[1], e[2]], home], None))
-        return legs
 
 
 def reinspection_planner_from_mission(cfg, reinspection: ReinspectionParams = ReinspectionParams(),
