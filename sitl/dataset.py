@@ -161,6 +161,27 @@ def _lighting_for(d: DatasetDef, plant: Plant, traj: ScriptedInspection, cam: Ca
     return Lighting(sun_dir_enu=tuple(s), **kw)
 
 
+def write_telemetry(w: FlightFolderWriter, plant: Plant, traj: ScriptedInspection, gnss: GnssErrorModel,
+                    seed: int, t_end_s: float) -> None:
+    """telemetry.csv at its own rate (TELEMETRY_HZ) over the flown span: GNSS fixes from the error
+    model, attitude and gimbal angles with small seeded noise, as an autopilot log would have."""
+    t_tel = np.arange(0.0, t_end_s + 1e-9 + 0.5 / TELEMETRY_HZ, 1.0 / TELEMETRY_HZ)
+    p_true, v_true = traj.positions_velocities(t_tel)
+    fixes = gnss.measure(t_tel, p_true, v_true)
+    lon, lat, h = plant.frame.to_geodetic(fixes.enu_m)
+    v_ned = enu_to_ned(fixes.vel_enu_m_s)
+    att_rng = np.random.default_rng([seed, 0xA77])
+    for i, t in enumerate(t_tel):
+        st = traj.state(float(t))
+        by, bp, br = st.body_deg
+        gy, gp, gr = st.gimbal_deg
+        e = att_rng.normal(0.0, 1.0, 6)
+        w.add_telemetry(TelemetrySample(
+            float(t), float(lat[i]), float(lon[i]), float(h[i]), float(v_ned[i, 0]), float(v_ned[i, 1]),
+            float(v_ned[i, 2]), br + 0.2 * e[0], bp + 0.2 * e[1], (by + 0.5 * e[2]) % 360.0,
+            gr + 0.05 * e[3], gp + 0.1 * e[4], (gy + 0.3 * e[5]) % 360.0))
+
+
 def make_flight(name: str, out_dir: str | Path, seed: int | None = None, frames: int | None = None,
                 overwrite: bool = False, progress: bool = True) -> Path:
     """Render a paper-like flight folder (DESIGN.md) with truth.
@@ -212,22 +233,7 @@ def make_flight(name: str, out_dir: str | Path, seed: int | None = None, frames:
         w.write_truth_file("plant_truth.geojson", json.dumps(plant_to_geojson(plant), separators=(",", ":")))
         w.ensure_truth_files()
         t_end = (n - 1) / d.fps
-        # telemetry at its own rate over the rendered span
-        t_tel = np.arange(0.0, t_end + 1e-9 + 0.5 / TELEMETRY_HZ, 1.0 / TELEMETRY_HZ)
-        p_true, v_true = traj.positions_velocities(t_tel)
-        fixes = gnss.measure(t_tel, p_true, v_true)
-        lon, lat, h = plant.frame.to_geodetic(fixes.enu_m)
-        v_ned = enu_to_ned(fixes.vel_enu_m_s)
-        att_rng = np.random.default_rng([seed, 0xA77])
-        for i, t in enumerate(t_tel):
-            st = traj.state(float(t))
-            by, bp, br = st.body_deg
-            gy, gp, gr = st.gimbal_deg
-            e = att_rng.normal(0.0, 1.0, 6)
-            w.add_telemetry(TelemetrySample(
-                float(t), float(lat[i]), float(lon[i]), float(h[i]), float(v_ned[i, 0]), float(v_ned[i, 1]),
-                float(v_ned[i, 2]), br + 0.2 * e[0], bp + 0.2 * e[1], (by + 0.5 * e[2]) % 360.0,
-                gr + 0.05 * e[3], gp + 0.1 * e[4], (gy + 0.3 * e[5]) % 360.0))
+        write_telemetry(w, plant, traj, gnss, seed, t_end)
         with _progress(progress, f"{d.name}: rendering", n) as bar:
             for k in range(n):
                 t = k / d.fps

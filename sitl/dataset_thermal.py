@@ -32,9 +32,8 @@ import numpy as np
 
 from inspector.camera import look_at
 from inspector.errors import InspectorError
-from inspector.geo import enu_to_ned
 from inspector.plant import plant_to_geojson
-from inspector.record import FlightFolderWriter, TelemetrySample
+from inspector.record import FlightFolderWriter
 from inspector.thermal import dn_from_celsius, h20t_rig, h20t_thermal_640, thermal_view
 
 from sitl import dataset as rgb
@@ -125,7 +124,7 @@ def make_thermal_flight(name: str, out_dir: str | Path, seed: int | None = None,
             "module_nominal_c": {plant.ids[i]: round(float(v) - 273.15, 3) for i, v in enumerate(tw.modules.nominal_k)},
         }))
         w.ensure_truth_files()
-        _write_telemetry(w, plant, traj, gnss, seed, (n - 1) / d.fps)
+        rgb.write_telemetry(w, plant, traj, gnss, seed, (n - 1) / d.fps)
         with rgb._progress(progress, f"{td.name}: rendering", n) as bar:
             for k in range(n):
                 t = k / d.fps
@@ -138,26 +137,6 @@ def make_thermal_flight(name: str, out_dir: str | Path, seed: int | None = None,
                 w.add_gaps(k, truth.gaps)
                 bar(1)
     return out
-
-
-def _write_telemetry(w: FlightFolderWriter, plant, traj: ScriptedInspection, gnss: GnssErrorModel, seed: int,
-                     t_end: float) -> None:
-    """telemetry.csv exactly as `sitl.dataset.make_flight` writes it (same seeds, same errors)."""
-    t_tel = np.arange(0.0, t_end + 1e-9 + 0.5 / rgb.TELEMETRY_HZ, 1.0 / rgb.TELEMETRY_HZ)
-    p_true, v_true = traj.positions_velocities(t_tel)
-    fixes = gnss.measure(t_tel, p_true, v_true)
-    lon, lat, h = plant.frame.to_geodetic(fixes.enu_m)
-    v_ned = enu_to_ned(fixes.vel_enu_m_s)
-    att_rng = np.random.default_rng([seed, 0xA77])
-    for i, t in enumerate(t_tel):
-        st = traj.state(float(t))
-        by, bp, br = st.body_deg
-        gy, gp, gr = st.gimbal_deg
-        e = att_rng.normal(0.0, 1.0, 6)
-        w.add_telemetry(TelemetrySample(
-            float(t), float(lat[i]), float(lon[i]), float(h[i]), float(v_ned[i, 0]), float(v_ned[i, 1]),
-            float(v_ned[i, 2]), br + 0.2 * e[0], bp + 0.2 * e[1], (by + 0.5 * e[2]) % 360.0,
-            gr + 0.05 * e[3], gp + 0.1 * e[4], (gy + 0.3 * e[5]) % 360.0))
 
 
 def make_thermal_train_set(out_dir: str | Path, n_images: int, seed: int, size: tuple[int, int] = (640, 512),

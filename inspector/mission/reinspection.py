@@ -58,7 +58,6 @@ from inspector.mission.planner import (
     Planner,
     PlannerParams,
     RowPlan,
-    TransitLeg,
     evaluate_viewpoint,
     order_rows,
     transit_legs,
