@@ -575,3 +575,74 @@ def test_full_resolution_masks_are_accepted():
     b = EdgeDetector(cam, module_size_m=size, mask_fn=lambda im: tr.row_mask).analyze(img)
     assert len(a.detections.modules) >= 20
     assert abs(len(a.detections.modules) - len(b.detections.modules)) <= 2
+
+
+# --------------------------------------------------------------------------- presets, thermal
+def test_presets_and_their_errors():
+    th = EdgeParams.preset("thermal")
+    assert th.ridge_polarity == "dark" and th.outer_frame_frac == 1.0
+    assert EdgeParams.preset("rgb") == EdgeParams()
+    assert EdgeParams.preset("thermal", long_weight_min=80).long_weight_min == 80
+    with pytest.raises(ConfigError, match="unknown"):
+        EdgeParams.preset("infrared")
+    with pytest.raises(ConfigError, match="ridge_polarity"):
+        EdgeParams(ridge_polarity="grey")
+    with pytest.raises(ConfigError, match="not both"):
+        EdgeDetector(params=EdgeParams(), preset="thermal")
+    assert EdgeDetector(preset="thermal", canny_low=100.0).params.ridge_polarity == "dark"
+
+
+def test_thermal_preset_on_a_drawn_white_hot_scene():
+    """640x512 thermal-like view: warm (bright) cells, cool (dark) frames, ground a little warmer.
+
+    The RGB parameters look for thin *bright* frame bands (here only the ground showing between
+    two dark frames); the thermal preset uses every edge and puts the outer corners at the module
+    edge (the strong step is cell -> frame, one frame width inside the edge).
+    """
+    cam = CameraModel(640, 512, 1107.8, 1107.8, 319.5, 255.5, (-0.03, 0.0, 0.0, 0.0, 0.0))
+    plant = ppa_plant()
+    img, ids, tpx = synthetic_scene(plant, cam, front_view(plant, 20.0, along_m=3.0), seed=2,
+                                    cell_gray=(175, 175, 175), frame_gray=(45, 45, 45), ground_gray=60)
+    assert len(tpx) >= 12
+    rgb = EdgeDetector(cam)
+    th = EdgeDetector(cam, preset="thermal")
+    for _ in range(2):  # let the adaptive blur settle
+        r_rgb, r_th = rgb.analyze(img), th.analyze(img)
+    iou_rgb, _ = match_truth(r_rgb.detections, tpx)
+    iou, err = match_truth(r_th.detections, tpx)
+    ok = iou >= 0.5
+    print(f"thermal-like drawn scene: rgb params {(iou_rgb >= 0.5).mean():.2f}, thermal preset {ok.mean():.2f}, "
+          f"median corner err {np.median(err[ok]):.2f} px")
+    assert ok.mean() >= 0.9 and ok.mean() >= (iou_rgb >= 0.5).mean() + 0.2
+    assert np.median(err[ok]) <= 1.0
+    assert len(r_th.detections.modules) <= ok.sum() + 1
+
+
+def test_band_pixels_collects_every_edge_pixel_of_the_band_once():
+    rng = np.random.default_rng(3)
+    img = (rng.uniform(size=(120, 200)) < 0.2).astype(np.uint8) * 255
+    lines = np.stack([eg.line_through(np.array([0.0, 30.0]), np.array([199.0, 70.0])),
+                      eg.line_through(np.array([90.0, 0.0]), np.array([130.0, 119.0]))])
+    p0, p1, ok = eg.border_points_many(lines, 200, 120)
+    assert ok.all()
+    li, u, v = eg.band_pixels(lines, p0, p1, np.arange(2), img, 4.0)
+    vv, uu = np.nonzero(img)
+    for k in range(2):
+        d = np.abs(lines[k, 0] * uu + lines[k, 1] * vv + lines[k, 2])
+        want = {(a, b) for a, b, dd in zip(uu, vv, d) if dd < 4.0}
+        got = list(zip(u[li == k], v[li == k]))
+        assert len(got) == len(set(got))  # each pixel once
+        assert set(got) == want
+
+
+def test_linkage_cut_gives_the_fcluster_partition():
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import pdist
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        x = rng.normal(size=(int(rng.integers(2, 40)), 2)) * 5.0
+        z = linkage(pdist(x), method="complete")
+        t = float(rng.uniform(0.0, 10.0))
+        a, b = fcluster(z, t=t, criterion="distance"), eg._cut_linkage(z, len(x), t)
+        assert len(set(zip(a, b))) == len(set(a)) == len(set(b))
