@@ -375,7 +375,9 @@ def canny_with_gradients(gray: np.ndarray, low: float, high: float, high_rel: fl
 
 def edge_directions(edges: np.ndarray, dx: np.ndarray, dy: np.ndarray):
     """Edge pixel coordinates and their gradient direction in [0, pi) and magnitude."""
-    v, u = np.nonzero(edges)
+    pts = cv2.findNonZero(edges)  # same row-major order as np.nonzero, several times faster
+    pts = np.zeros((0, 2), np.int64) if pts is None else pts.reshape(-1, 2)
+    u, v = pts[:, 0], pts[:, 1]
     gx = dx[v, u].astype(np.float32)
     gy = dy[v, u].astype(np.float32)
     return v, u, np.mod(np.arctan2(gy, gx), np.pi), np.hypot(gx, gy)
