@@ -33,7 +33,7 @@ from inspector.types import Detections, Pose
 from inspector.vision.anchors import AnchorParams
 from inspector.vision.association import AssociationParams, Associator
 
-MISSION_END_MODULE_DIST = 0.22  # see FramePipeline.anchor_params
+MISSION_END_MODULE_DIST = 0.02  # see FramePipeline.anchor_params
 from inspector.vision.patches import PatchParams, PatchStore, module_patch
 
 
@@ -209,9 +209,12 @@ class FramePipeline:
         self.n_frames = 0
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
-        # bench-end test of the anchors: on rendered PPA1 frames with the U-Net, the patch beyond a true
-        # row end keeps a histogram distance of 0.23-0.33 from the modules while the next module of an
-        # interior one is at 0.09-0.23 (p99); the anchors' default 0.3 rejected every end
+        # bench-end test of the anchors: the grey-level histogram of the patch beyond a row end is no
+        # reliable cue on the rendered plants: on U-Net PPA1 frames true ends score 0.23-0.33 against
+        # the modules (interior next modules 0.09-0.23 p99), on PPB one of five lines 0.04 (dark grass);
+        # the anchors' default 0.3 rejected every end. The mission keeps only the geometric evidence
+        # (no detection within 2 pitches beyond, every line ending at the same column, inside the image)
+        # plus the N-of-2N confirmation with a plausible PnP pose and the later gap re-checks.
         self.anchor_params = AnchorParams(end_module_dist=MISSION_END_MODULE_DIST)
         self.reanchor_rejected_n = 4  # this many rejected PnP poses in a row drop the tracks [-]
         self._n_rejected = 0
