@@ -408,9 +408,24 @@ def split_edges(shape: tuple[int, int], v: np.ndarray, u: np.ndarray, ang: np.nd
     is_long = np.abs(np.mod(ang - normal_rad + np.pi / 2, np.pi) - np.pi / 2) < band_rad
     long_map = np.zeros(shape, np.uint8)
     short_map = np.zeros(shape, np.uint8)
-    long_map[v[is_long], u[is_long]] = 255
-    short_map[v[~is_long], u[~is_long]] = 255
+    flat = v.astype(np.int64) * shape[1] + u
+    long_map.reshape(-1)[flat[is_long]] = 255
+    short_map.reshape(-1)[flat[~is_long]] = 255
     return long_map, short_map
+
+
+def percentile_u8(img: np.ndarray, q: float) -> float:
+    """``np.percentile(img, q)`` (linear interpolation) of a uint8 image from its histogram."""
+    hist = np.bincount(np.ascontiguousarray(img).ravel(), minlength=256)
+    n = int(hist.sum())
+    if n == 0:
+        return 0.0
+    pos = q / 100.0 * (n - 1)
+    k = int(np.floor(pos))
+    cum = np.cumsum(hist)
+    lo = int(np.searchsorted(cum, k + 1))  # value of the k-th (0-based) order statistic
+    hi = int(np.searchsorted(cum, min(k + 2, n)))
+    return lo + (pos - k) * (hi - lo)
 
 
 def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: float,
@@ -436,7 +451,7 @@ def frame_ridge_masks(gray: np.ndarray, normal_rad: float, kernel_px: int, rel: 
     for ks in (k_across_long, k_across_short):
         op = cv2.MORPH_TOPHAT if polarity == "bright" else cv2.MORPH_BLACKHAT
         th = cv2.morphologyEx(gray, op, cv2.getStructuringElement(cv2.MORPH_RECT, ks))
-        level = max(float(np.percentile(th[::2, ::2], 99.5)) * rel, 8.0)
+        level = max(percentile_u8(th[::2, ::2], 99.5) * rel, 8.0)
         m = np.where(th > level, np.uint8(255), np.uint8(0))
         if reach_px > 0:
             m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * reach_px + 1, 2 * reach_px + 1)))
@@ -649,25 +664,30 @@ class EdgeDetector:
         else:
             aspect = p.aspect_range
         cells, quads, scores, vids = [], [], [], []
-        for cyc in cycles:
-            vl = graph.vertex_lines[list(cyc)]
-            li, sj = np.unique(vl[:, 0]), np.unique(vl[:, 1])
-            if len(li) != 2 or len(sj) != 2:
-                continue
-            lookup = {(int(a), int(b)): v for v, (a, b) in zip(cyc, vl)}
-            order = [lookup[(li[0], sj[0])], lookup[(li[0], sj[1])], lookup[(li[1], sj[1])], lookup[(li[1], sj[0])]]
-            q = graph.vertices_px[order]
-            w_px, h_px = _quad_size(q)
-            if not (p.side_range_px[0] <= min(w_px, h_px) and max(w_px, h_px) <= p.side_range_px[1]):
-                continue
-            if not aspect[0] <= h_px / w_px <= aspect[1]:
-                continue
-            ring = order + order[:1]
-            s = np.mean([support[(min(a, b), max(a, b))] for a, b in zip(ring[:-1], ring[1:])])
-            cells.append((int(li[0]), int(sj[0]), int(li[1]), int(sj[1])))
-            quads.append(q)
-            scores.append(float(s))
-            vids.append(order)
+        if cycles:  # all 4-cycles at once: the cells bounded by exactly two lines of each family
+            cyc = np.asarray(cycles, int)
+            vl = graph.vertex_lines[cyc]  # (C, 4, 2)
+            ls, ss = np.sort(vl[..., 0], axis=1), np.sort(vl[..., 1], axis=1)
+            ok = ((ls[:, 0] == ls[:, 1]) & (ls[:, 2] == ls[:, 3]) & (ls[:, 1] != ls[:, 2])
+                  & (ss[:, 0] == ss[:, 1]) & (ss[:, 2] == ss[:, 3]) & (ss[:, 1] != ss[:, 2]))
+            cyc, vl, ls, ss = cyc[ok], vl[ok], ls[ok], ss[ok]
+            want = np.stack([np.stack([ls[:, 0], ss[:, 0]], 1), np.stack([ls[:, 0], ss[:, 2]], 1),
+                             np.stack([ls[:, 2], ss[:, 2]], 1), np.stack([ls[:, 2], ss[:, 0]], 1)], 1)  # TL TR BR BL
+            match = (vl[:, None, :, :] == want[:, :, None, :]).all(axis=3)  # (C, corner, cycle pos)
+            order = np.take_along_axis(cyc, np.argmax(match, axis=2), axis=1)  # (C, 4) vertex ids
+            q = graph.vertices_px[order]  # (C, 4, 2)
+            w_px = 0.5 * (np.linalg.norm(q[:, 1] - q[:, 0], axis=1) + np.linalg.norm(q[:, 2] - q[:, 3], axis=1))
+            h_px = 0.5 * (np.linalg.norm(q[:, 3] - q[:, 0], axis=1) + np.linalg.norm(q[:, 2] - q[:, 1], axis=1))
+            good = ((p.side_range_px[0] <= np.minimum(w_px, h_px)) & (np.maximum(w_px, h_px) <= p.side_range_px[1])
+                    & (aspect[0] <= h_px / w_px) & (h_px / w_px <= aspect[1]))
+            for k in np.flatnonzero(good):
+                o = order[k].tolist()
+                ring = o + o[:1]
+                sc = np.mean([support[(min(a, b), max(a, b))] for a, b in zip(ring[:-1], ring[1:])])
+                cells.append((int(ls[k, 0]), int(ss[k, 0]), int(ls[k, 2]), int(ss[k, 2])))
+                quads.append(q[k])
+                scores.append(float(sc))
+                vids.append(o)
         keep = _neighbour_size_filter(cells, quads, p.neighbour_ratio_max)
         sel = [i for i, k in enumerate(keep) if k]
         return (graph, [cells[i] for i in sel], [quads[i] for i in sel], [scores[i] for i in sel],
