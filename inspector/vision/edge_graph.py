@@ -657,6 +657,40 @@ class LineGraph:
         return adj
 
 
+def _line_runs(lines: np.ndarray, supported: np.ndarray, max_gap_px: float):
+    """Supported runs of every line sampled at 1 px across the image (all lines at once).
+
+    Each line is sampled like ``np.linspace(p0, p1, ceil(|p1 - p0|) + 1)`` between its border
+    points; supported samples (``supported[v, u]``) separated by gaps <= max_gap_px form runs.
+
+    Returns
+    -------
+    pts : (S, 2) samples; start : (N + 1,) offsets of each line's samples; ok : (N,) line
+    crosses the image; run_line, run_a, run_b, run_n : (R,) line, first and last local sample
+    index and number of supported samples of each run (ordered by line, then along it)
+    """
+    h, w = supported.shape
+    p0, p1, ok = border_points_many(np.asarray(lines, float).reshape(-1, 3), w, h)
+    p0, p1 = np.where(ok[:, None], p0, 0.0), np.where(ok[:, None], p1, 0.0)
+    seg = p1 - p0
+    cnt = np.where(ok, np.ceil(np.hypot(seg[:, 0], seg[:, 1])).astype(np.int64) + 1, 0)
+    start = np.concatenate([[0], np.cumsum(cnt)])
+    li = np.repeat(np.arange(len(p0)), cnt)
+    k = np.arange(start[-1]) - start[li]
+    t = k / np.maximum(cnt[li] - 1, 1)
+    pts = p0[li] + t[:, None] * seg[li]
+    u = np.clip(np.rint(pts[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(pts[:, 1]).astype(np.int64), 0, h - 1)
+    idx = np.flatnonzero(supported[v, u])
+    s_line, s_k = li[idx], k[idx]
+    new = np.ones(len(idx), bool)
+    if len(idx) > 1:
+        new[1:] = (s_line[1:] != s_line[:-1]) | (np.diff(s_k) > max_gap_px)
+    first = np.flatnonzero(new)
+    last = np.concatenate([first[1:] - 1, [len(idx) - 1]]) if len(first) else first
+    return pts, start, ok, s_line[first], s_k[first], s_k[last], last - first + 1
+
+
 def support_extents(lines: np.ndarray, extents: np.ndarray, supported: np.ndarray,
                     max_gap_px: float) -> np.ndarray:
     """Grow each segment along its line over the edge-supported runs that touch it.
@@ -669,34 +703,27 @@ def support_extents(lines: np.ndarray, extents: np.ndarray, supported: np.ndarra
     ----------
     lines : (N, 3); extents : (N, 2, 2) segment endpoints; supported : (H, W) bool
     """
-    h, w = supported.shape
     out = np.asarray(extents, float).reshape(-1, 2, 2).copy()
-    for i in range(len(lines)):
-        bp = border_points_1(lines[i], w, h)
-        if bp is None:
-            continue
-        p0, p1 = bp
-        n = int(np.ceil(np.linalg.norm(p1 - p0))) + 1
-        t = np.linspace(0.0, 1.0, n)
-        pts = p0[None] + t[:, None] * (p1 - p0)[None]
-        u = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
-        v = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
-        sup = supported[v, u]
-        idx = np.flatnonzero(sup)
-        if len(idx) == 0:
-            continue
-        breaks = np.flatnonzero(np.diff(idx) > max_gap_px)
-        starts = np.concatenate([[idx[0]], idx[breaks + 1]])
-        ends = np.concatenate([idx[breaks], [idx[-1]]])
-        d = p1 - p0
-        ln = float(np.linalg.norm(d))
-        te = (out[i] - p0) @ d / (ln * ln) * (n - 1)  # sample index of the segment ends
-        lo, hi = te.min(), te.max()
-        new_lo, new_hi = lo, hi
-        for a, b in zip(starts, ends):
-            if b >= lo - max_gap_px and a <= hi + max_gap_px:
-                new_lo, new_hi = min(new_lo, a), max(new_hi, b)
-        out[i] = [pts[int(np.clip(round(new_lo), 0, n - 1))], pts[int(np.clip(round(new_hi), 0, n - 1))]]
+    if len(out) == 0:
+        return out
+    pts, start, ok, r_line, r_a, r_b, _ = _line_runs(lines, supported, max_gap_px)
+    n = start[1:] - start[:-1]
+    p0 = pts[np.minimum(start[:-1], max(len(pts) - 1, 0))] if len(pts) else np.zeros((len(out), 2))
+    p1 = pts[np.maximum(start[1:] - 1, 0)] if len(pts) else np.zeros((len(out), 2))
+    d = p1 - p0
+    ln2 = np.maximum((d * d).sum(axis=1), 1e-18)
+    te = ((out - p0[:, None]) * d[:, None]).sum(axis=2) / ln2[:, None] * (n - 1)[:, None]  # sample index of the ends
+    lo, hi = te.min(axis=1), te.max(axis=1)
+    has = np.zeros(len(out), bool)
+    has[r_line] = True
+    touch = (r_b >= lo[r_line] - max_gap_px) & (r_a <= hi[r_line] + max_gap_px)
+    new_lo, new_hi = lo.copy(), hi.copy()
+    np.minimum.at(new_lo, r_line[touch], r_a[touch].astype(float))
+    np.maximum.at(new_hi, r_line[touch], r_b[touch].astype(float))
+    upd = np.flatnonzero(ok & has)
+    for i_lo, arr in ((0, new_lo), (1, new_hi)):
+        j = np.clip(np.round(arr[upd]), 0, n[upd] - 1).astype(np.int64)
+        out[upd, i_lo] = pts[start[upd] + j]
     return out
 
 
@@ -715,30 +742,13 @@ def support_runs(lines: np.ndarray, supported: np.ndarray, max_gap_px: float,
     extents : (K, 2, 2) run end points [px]
     support : (K,) number of supported samples of each run
     """
-    h, w = supported.shape
-    parent, ext, sup = [], [], []
-    for i in range(len(lines)):
-        bp = border_points_1(lines[i], w, h)
-        if bp is None:
-            continue
-        p0, p1 = bp
-        n = int(np.ceil(np.linalg.norm(p1 - p0))) + 1
-        t = np.linspace(0.0, 1.0, n)
-        pts = p0[None] + t[:, None] * (p1 - p0)[None]
-        u = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
-        v = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
-        idx = np.flatnonzero(supported[v, u])
-        if len(idx) == 0:
-            continue
-        breaks = np.flatnonzero(np.diff(idx) > max_gap_px)
-        starts = np.concatenate([[0], breaks + 1])
-        ends = np.concatenate([breaks, [len(idx) - 1]])
-        for a, b in zip(starts, ends):
-            if idx[b] - idx[a] + 1 >= min_length_px:
-                parent.append(i)
-                ext.append([pts[idx[a]], pts[idx[b]]])
-                sup.append(b - a + 1)
-    return (np.asarray(parent, int), np.asarray(ext, float).reshape(-1, 2, 2), np.asarray(sup, float))
+    if len(lines) == 0:
+        return np.zeros(0, int), np.zeros((0, 2, 2)), np.zeros(0)
+    pts, start, _, r_line, r_a, r_b, r_n = _line_runs(lines, supported, max_gap_px)
+    keep = r_b - r_a + 1 >= min_length_px
+    r_line, r_a, r_b, r_n = r_line[keep], r_a[keep], r_b[keep], r_n[keep]
+    ext = np.stack([pts[start[r_line] + r_a], pts[start[r_line] + r_b]], axis=1).reshape(-1, 2, 2)
+    return r_line.astype(int), ext.astype(float), r_n.astype(float)
 
 
 def intersect(l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
