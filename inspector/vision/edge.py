@@ -853,12 +853,15 @@ def _crossing(lines: np.ndarray, votes: np.ndarray, w: int, h: int, seg: np.ndar
 def _cluster_extents(cl: np.ndarray, seg: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Extent (2, 2) of each cluster's segments, projected on the cluster line."""
     out = np.zeros((len(cl), 2, 2))
-    for k, l in enumerate(cl):
-        pts = seg[labels == k].reshape(-1, 2)
-        d = np.array([-l[1], l[0]])
-        t = pts @ d
-        foot = pts - (pts @ l[:2] + l[2])[:, None] * l[None, :2]
-        out[k] = foot[[np.argmin(t), np.argmax(t)]]
+    if len(cl) == 0:
+        return out
+    pts = np.asarray(seg, float).reshape(-1, 2)
+    lab = np.repeat(np.asarray(labels, int), 2)
+    l = cl[lab]
+    t = pts[:, 0] * -l[:, 1] + pts[:, 1] * l[:, 0]
+    foot = pts - (pts[:, 0] * l[:, 0] + pts[:, 1] * l[:, 1] + l[:, 2])[:, None] * l[:, :2]
+    out[:, 0] = foot[eg._group_first(lab, -t)]
+    out[:, 1] = foot[eg._group_first(lab, t)]
     return out
 
 

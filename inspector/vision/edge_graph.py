@@ -384,25 +384,41 @@ def hausdorff_segment_distance(lines: np.ndarray, extents: np.ndarray) -> np.nda
     return d
 
 
+def _group_first(labels: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Per label (0..L-1 present), the index of the member with the largest key (first on ties)."""
+    order = np.lexsort((-key, labels))
+    first = np.ones(len(order), bool)
+    first[1:] = labels[order][1:] != labels[order][:-1]
+    out = np.zeros(labels.max() + 1, int)
+    out[labels[order][first]] = order[first]
+    return out
+
+
 def _split_by_gaps(labels: np.ndarray, extents: np.ndarray, max_gap_px: float) -> np.ndarray:
-    """Split each cluster into chains of segments whose gaps along the line are <= max_gap_px."""
+    """Split each cluster into chains of segments whose gaps along the line are <= max_gap_px.
+
+    Along the direction of the cluster's longest segment, segments sorted by their start
+    begin a new chain where they start more than max_gap_px beyond the reach of the ones
+    before. Chains are numbered by cluster, then along the line.
+    """
+    labels = np.asarray(labels)
+    if len(labels) == 0:
+        return labels.copy()
+    _, lab = np.unique(labels, return_inverse=True)
+    dirs = extents[:, 1] - extents[:, 0]
+    ln = np.hypot(dirs[:, 0], dirs[:, 1])
+    ref = dirs[_group_first(lab, ln)]
+    ref = ref / np.maximum(np.hypot(ref[:, 0], ref[:, 1]), 1e-12)[:, None]
+    t = (extents * ref[lab][:, None, :]).sum(axis=2)  # (N, 2)
+    lo, hi = t.min(axis=1), t.max(axis=1)
+    order = np.lexsort((lo, lab))
+    lab_o, lo_o, hi_o = lab[order], lo[order], hi[order]
+    span = float(np.max(np.abs(t))) * 4.0 + 4.0 * max_gap_px + 1.0
+    reach = np.maximum.accumulate(hi_o + lab_o * span) - lab_o * span  # running max per cluster
+    new = np.ones(len(order), bool)
+    new[1:] = (lab_o[1:] != lab_o[:-1]) | (lo_o[1:] > reach[:-1] + max_gap_px)
     out = np.empty_like(labels)
-    nxt = 0
-    for k in np.unique(labels):
-        idx = np.flatnonzero(labels == k)
-        e = extents[idx]
-        dirs = e[:, 1] - e[:, 0]
-        ref = dirs[np.argmax(np.linalg.norm(dirs, axis=1))]
-        ref = ref / max(np.linalg.norm(ref), 1e-12)
-        t = e @ ref
-        lo, hi = t.min(axis=1), t.max(axis=1)
-        order = np.argsort(lo)
-        reach = -np.inf
-        for i in order:
-            if lo[i] > reach + max_gap_px:
-                nxt += 1
-            out[idx[i]] = nxt - 1
-            reach = max(reach, hi[i])
+    out[order] = np.cumsum(new) - 1
     return out
 
 
@@ -465,14 +481,11 @@ def cluster_lines(lines: np.ndarray, weights: np.ndarray, width: int, height: in
     if extents is not None:
         labels = _split_by_gaps(labels, np.asarray(extents, float).reshape(-1, 2, 2), max_gap_px)
     m = labels.max() + 1
+    ref = l[_group_first(labels, w)]  # each cluster's heaviest member sets the sign
+    members = l * np.sign((l[:, :2] * ref[labels, :2]).sum(axis=1))[:, None]
     out = np.zeros((m, 3))
-    cw = np.zeros(m)
-    for k in range(m):
-        idx = np.flatnonzero(labels == k)
-        ref = l[idx[np.argmax(w[idx])]]
-        members = l[idx] * np.sign(l[idx, :2] @ ref[:2])[:, None]
-        out[k] = (members * w[idx, None]).sum(axis=0)
-        cw[k] = w[idx].sum()
+    np.add.at(out, labels, members * w[:, None])
+    cw = np.bincount(labels, w, m)
     return normalize_lines(out), cw, labels
 
 
