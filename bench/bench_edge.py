@@ -84,9 +84,13 @@ def score_frame(detections, truth_px: np.ndarray) -> dict:
     return {"possible": len(truth_px), "matched": len(used_t), "false_pos": len(quads) - len(used_d), "errs": errs}
 
 
-def evaluate_flight(name: str, frames: int = 40, stride: int = 1, preseg: bool = False,
+def evaluate_flight(name: str, frames: int = 40, stride: int = 1, preseg: bool | str = False,
                     detector_kwargs: dict | None = None) -> dict:
-    """Detection success / false positives / corner errors of the edge detector on a replica."""
+    """Detection success / false positives / corner errors of the edge detector on a replica.
+
+    preseg : False (none), True or "oracle" (renderer row-area truth at 400x225), "unet" (the
+        trained pre-segmentation U-Net of weights/manifest.toml, ``PreSegmenter.mask_lowres``)
+    """
     import cv2
 
     from inspector.vision.edge import EdgeDetector
@@ -96,7 +100,11 @@ def evaluate_flight(name: str, frames: int = 40, stride: int = 1, preseg: bool =
     kw.update(detector_kwargs or {})
     current: dict = {}
     mask_fn = None
-    if preseg:
+    if preseg == "unet":
+        from inspector.vision.unet import PreSegmenter
+
+        mask_fn = PreSegmenter(threads=2).mask_lowres
+    elif preseg:
         masks = _row_masks(fl)
 
         def mask_fn(img):  # noqa: ANN001 - the oracle for the frame being evaluated
@@ -125,7 +133,8 @@ def evaluate_flight(name: str, frames: int = 40, stride: int = 1, preseg: bool =
         errs.extend(s["errs"])
     e = np.asarray(errs)
     return {
-        "flight": name, "frames": tot["frames"], "preseg": "oracle row mask" if preseg else None,
+        "flight": name, "frames": tot["frames"],
+        "preseg": {"unet": "pre-segmentation U-Net"}.get(preseg, "oracle row mask") if preseg else None,
         "possible": tot["possible"], "success": round(tot["matched"] / max(tot["possible"], 1), 4),
         "inspected_row_possible": tot["row_possible"],
         "inspected_row_success": round(tot["row_matched"] / max(tot["row_possible"], 1), 4),
@@ -220,10 +229,16 @@ def edge_latency_1080p(repeat: int = 60) -> dict:
 
 
 def edge_quality(frames: int = 40, stride: int = 2) -> dict:
+    from inspector.errors import WeightsError
+
     out = {}
     for name in ("ppa1", "ppa2", "ppb", "heldout"):
         out[name] = evaluate_flight(name, frames, stride)
         out[name + "_preseg"] = evaluate_flight(name, frames, stride, preseg=True)
+        try:
+            out[name + "_preseg_unet"] = evaluate_flight(name, frames, stride, preseg="unet")
+        except (WeightsError, ImportError, FileNotFoundError) as e:
+            out[name + "_preseg_unet"] = {"available": False, "reason": str(e)}
     out["target_success"] = 0.98
     return out
 

@@ -67,6 +67,9 @@ class EdgeParams:
     long_weight_min, short_weight_min : weight thresholds of the long family (standard Hough
         votes [edge px]) and the short family (probabilistic Hough segment length [px])
     short_max_gap_px : largest gap bridged inside one short segment [px]
+    mask_long_weight_min : the long family's threshold when a pre-segmentation mask is used
+        (None: long_weight_min): the mask removes the clutter that the higher threshold is
+        for, and a short visible bench (the bench end) has long edges of ~100 px [edge px]
     max_lines_per_family : strongest Hough lines kept per family before clustering
     refine_band_px : each Hough line is refitted (TLS) to the edge pixels within this [px]
     cluster_distance_px : Hausdorff distance at which clustering stops [px]
@@ -127,6 +130,7 @@ class EdgeParams:
     short_theta_deg: float = 1.0
     short_max_gap_px: float = 3.0
     long_weight_min: int = 120
+    mask_long_weight_min: int | None = 60
     short_weight_min: int = 25
     max_lines_per_family: int = 250
     refine_band_px: float = 5.0
@@ -175,6 +179,8 @@ class EdgeParams:
             bad("stretch_percentiles", "must be 0 <= lo < hi <= 100")
         if not 0 < self.long_band_deg < 90:
             bad("long_band_deg", "must be in (0, 90)")
+        if self.mask_long_weight_min is not None and self.mask_long_weight_min < 1:
+            bad("mask_long_weight_min", "must be >= 1 or None")
         if self.long_weight_min < 1 or self.short_weight_min < 1:
             bad("short_weight_min", "vote thresholds must be >= 1")
         if not self.cluster_distance_px > 0:
@@ -740,7 +746,8 @@ class EdgeDetector:
         th_res = np.radians(p.hough_theta_deg)
         lo_t, hi_t = normal - band, normal + band
         theta_range = (lo_t, hi_t) if lo_t >= 0 and hi_t <= np.pi else None
-        l_lines, l_votes = hough_lines(long_map, p.long_weight_min, th_res, p.max_lines_per_family, theta_range)
+        l_min = p.long_weight_min if work_mask is None or p.mask_long_weight_min is None else p.mask_long_weight_min
+        l_lines, l_votes = hough_lines(long_map, l_min, th_res, p.max_lines_per_family, theta_range)
         s_lines, s_votes, s_seg = hough_segments(short_map, p.short_weight_min, np.radians(p.short_theta_deg),
                                                  p.short_max_gap_px, p.max_lines_per_family)
         if len(s_lines):  # short family: directions outside the long band only
