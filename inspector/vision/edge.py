@@ -67,6 +67,10 @@ class EdgeParams:
     long_weight_min, short_weight_min : weight thresholds of the long family (standard Hough
         votes [edge px]) and the short family (probabilistic Hough segment length [px])
     short_max_gap_px : largest gap bridged inside one short segment [px]
+    min_component_px, clutter_frac_min : when at least clutter_frac_min of the short family's
+        edge pixels lie in 8-connected components smaller than min_component_px (bounding-box
+        diagonal), those components are dropped before its Hough transform (ground texture,
+        :func:`drop_small_components`) [px], [-]; min_component_px 0 disables
     mask_long_weight_min : the long family's threshold when a pre-segmentation mask is used
         (None: long_weight_min): the mask removes the clutter that the higher threshold is
         for, and a short visible bench (the bench end) has long edges of ~100 px [edge px]
@@ -87,6 +91,9 @@ class EdgeParams:
         great circle perpendicular to the long one [deg]
     support_near_px, support_min : an edge of G(V,E) needs `support_min` of its samples within
         `support_near_px` of an edge pixel
+    family_support : graph edges along long (short) lines are supported only by the long
+        (short) family's edge pixels (gradient direction and frame-band filtered), not by any
+        Canny pixel: lines through ground texture find little support
     aspect_range : accepted module height / width in the working image when module_size_m is
         None [-]
     aspect_tolerance : with module_size_m, the accepted height / width is the module's own
@@ -129,6 +136,8 @@ class EdgeParams:
     hough_theta_deg: float = 0.5
     short_theta_deg: float = 1.0
     short_max_gap_px: float = 3.0
+    min_component_px: float = 10.0
+    clutter_frac_min: float = 0.3
     long_weight_min: int = 120
     mask_long_weight_min: int | None = 60
     short_weight_min: int = 25
@@ -143,6 +152,7 @@ class EdgeParams:
     vp_tol_deg: float = 2.5
     perp_tol_deg: float = 3.0
     support_near_px: float = 3.0
+    family_support: bool = False
     support_min: float = 0.6
     aspect_range: tuple[float, float] = (0.2, 5.0)
     aspect_tolerance: float = 1.6
@@ -179,6 +189,8 @@ class EdgeParams:
             bad("stretch_percentiles", "must be 0 <= lo < hi <= 100")
         if not 0 < self.long_band_deg < 90:
             bad("long_band_deg", "must be in (0, 90)")
+        if self.min_component_px < 0 or not 0 <= self.clutter_frac_min <= 1:
+            bad("min_component_px", "min_component_px must be >= 0 and clutter_frac_min in [0, 1]")
         if self.mask_long_weight_min is not None and self.mask_long_weight_min < 1:
             bad("mask_long_weight_min", "must be >= 1 or None")
         if self.long_weight_min < 1 or self.short_weight_min < 1:
@@ -471,6 +483,29 @@ def frame_ridge_filter(gray, long_map, short_map, normal_rad, kernel_px, rel, re
     return cv2.bitwise_and(long_map, lm), cv2.bitwise_and(short_map, sm)
 
 
+def drop_small_components(edge_map: np.ndarray, min_extent_px: float, clutter_frac_min: float = 0.0) -> np.ndarray:
+    """Remove 8-connected edge components whose bounding box diagonal is < min_extent_px,
+    when they hold at least ``clutter_frac_min`` of the edge pixels (a cluttered map).
+
+    Ground texture (gravel, grass) leaves short squiggles of every direction; the
+    probabilistic Hough transform clears the pixels of every line it walks, also of the
+    spurious ones the texture votes for, and so loses real column edges in clutter. Module
+    edges are long connected chains and stay. In a sparse map the small components are
+    mostly fragments of real (far, short) column edges and are kept.
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(edge_map, connectivity=8)
+    if n <= 1:
+        return edge_map
+    diag2 = stats[:, cv2.CC_STAT_WIDTH].astype(np.int64) ** 2 + stats[:, cv2.CC_STAT_HEIGHT].astype(np.int64) ** 2
+    big = diag2 >= min_extent_px ** 2
+    area = stats[1:, cv2.CC_STAT_AREA]
+    if area[~big[1:]].sum() < clutter_frac_min * max(area.sum(), 1):
+        return edge_map
+    keep = big.astype(np.uint8) * 255
+    keep[0] = 0
+    return keep[labels]
+
+
 def hough_lines(edge_map: np.ndarray, threshold: int, theta_res_rad: float, max_lines: int,
                 theta_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Standard Hough transform with votes -> (lines (N, 3) normalised, votes (N,)).
@@ -653,7 +688,7 @@ class EdgeDetector:
             self._rect[key] = make_rectification(self.camera, width, height, self.params.max_dim_px)
         return self._rect[key]
 
-    def _cells(self, l_sorted, s_sorted, s_ext, s_w, dist, l_ext=None, l_w=None):
+    def _cells(self, l_sorted, s_sorted, s_ext, s_w, dist, l_ext=None, l_w=None, dist_short=None):
         """Graph, its 4-cycles and the size/aspect filters -> (graph, cells, quads, scores, vids)."""
         p = self.params
         graph = eg.build_line_graph(l_sorted, s_sorted, dist, p.support_near_px, p.support_min,
@@ -661,7 +696,8 @@ class EdgeDetector:
                                     extent_margin_px=p.extent_margin_px, short_weights=s_w,
                                     min_separation_px=p.min_vertex_separation_px,
                                     long_extents=l_ext if p.extent_margin_px >= 0 else None,
-                                    long_weights=l_w if l_ext is not None else None)
+                                    long_weights=l_w if l_ext is not None else None,
+                                    dist_short_px=dist_short)
         cycles = eg.simple_4_cycles(graph.adjacency())
         support = {(int(a), int(b)): float(s) for (a, b), s in zip(graph.edges, graph.edge_support)}
         if p.module_size_m is not None:
@@ -743,6 +779,8 @@ class EdgeDetector:
         if p.ridge_kernel_px > 1:
             long_map, short_map = frame_ridge_filter(blurred, long_map, short_map, normal, p.ridge_kernel_px,
                                                      p.ridge_rel, p.ridge_reach_px, p.ridge_polarity)
+        if p.min_component_px > 0:
+            short_map = drop_small_components(short_map, p.min_component_px, p.clutter_frac_min)
         th_res = np.radians(p.hough_theta_deg)
         lo_t, hi_t = normal - band, normal + band
         theta_range = (lo_t, hi_t) if lo_t >= 0 and hi_t <= np.pi else None
@@ -802,9 +840,16 @@ class EdgeDetector:
         near = cv2.dilate(edges, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_near + 1, 2 * r_near + 1))) \
             if r_near > 0 else edges
         dist = np.where(near > 0, np.float32(0.0), np.float32(np.inf))  # 0 = an edge within support_near_px
+        dist_short = None
+        if p.family_support:  # graph edges supported by their own family's edge pixels only
+            ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_near + 1, 2 * r_near + 1))
+            near_l = cv2.dilate(long_map, ker) if r_near > 0 else long_map
+            near_s = cv2.dilate(short_map, ker) if r_near > 0 else short_map
+            dist = np.where(near_l > 0, np.float32(0.0), np.float32(np.inf))
+            dist_short = np.where(near_s > 0, np.float32(0.0), np.float32(np.inf))
         if len(s_sorted):
             s_ext = eg.support_extents(s_sorted, s_ext, near > 0, p.short_max_gap_px + 2.0)
-        graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w)
+        graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w, dist_short)
         # lines that bound no accepted cell (cell-grid lines, busbars, other structures) split
         # real modules into narrow cells: drop them and rebuild the graph once
         used_l = {c[0] for c in cells} | {c[2] for c in cells}
@@ -814,7 +859,7 @@ class EdgeDetector:
             l_sorted, s_sorted, s_ext, s_w = l_sorted[kl], s_sorted[ks], s_ext[ks], s_w[ks]
             if l_ext is not None:
                 l_ext, l_w = l_ext[kl], l_w[kl]
-            graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w)
+            graph, cells, quads, scores, vids = self._cells(l_sorted, s_sorted, s_ext, s_w, dist, l_ext, l_w, dist_short)
         rc, comp = eg.logical_coordinates(cells)
         if p.module_size_m is not None and quads:
             quads = module_corners_from_cells(cells, quads, p.module_size_m, p.frame_width_m, p.module_gap_m,

@@ -786,7 +786,8 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
                      max_rounds: int = 4, short_extents: np.ndarray | None = None,
                      extent_margin_px: float = 8.0, short_weights: np.ndarray | None = None,
                      min_separation_px: float = 3.0, long_extents: np.ndarray | None = None,
-                     long_weights: np.ndarray | None = None) -> LineGraph:
+                     long_weights: np.ndarray | None = None,
+                     dist_short_px: np.ndarray | None = None) -> LineGraph:
     """Vertices at the long x short intersections, edges between consecutive supported ones.
 
     ``dist_px`` is the distance transform of the edge map (distance to the nearest edge pixel).
@@ -798,7 +799,9 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
     Parameters
     ----------
     long_lines, short_lines : (A, 3), (B, 3) lines of the two families (any order)
-    dist_px : (H, W) float distance to the nearest edge pixel [px]
+    dist_px : (H, W) float distance to the nearest edge pixel [px]; with ``dist_short_px``
+        it is used for the long lines' edges only and dist_short_px for the short lines'
+        (family-specific evidence: edge pixels of the matching gradient direction)
     near_px : a sample is supported when its edge distance is <= near_px [px]
     min_support : minimum supported fraction of a graph edge [0..1]
     short_extents : optional (B, 2, 2) segment endpoints of the short lines: a vertex must lie
@@ -848,10 +851,11 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
                 if alive[i0, j] and alive[i1, j] and abs(t_short[i1, j] - t_short[i0, j]) < min_separation_px:
                     alive[i0 if wtl[i0] < wtl[i1] else i1, j] = False
     ok_px = dist_px <= near_px
+    ok_short_px = ok_px if dist_short_px is None else dist_short_px <= near_px
 
     # cumulative support along every whole line, sampled at 1 px of its parameter t (all lines
     # at once: one gather, one cumsum; line k's samples start at offset start[k])
-    def profiles(lines: np.ndarray):
+    def profiles(lines: np.ndarray, ok_map: np.ndarray):
         p0, p1, ok = border_points_many(lines, w, h)
         d = np.column_stack([-lines[:, 1], lines[:, 0]])
         ta, tb = (p0 * d).sum(axis=1), (p1 * d).sum(axis=1)
@@ -864,11 +868,11 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
         q = foot[li] + ts[:, None] * d[li]
         u = np.clip(np.rint(q[:, 0]).astype(np.int64), 0, w - 1)
         v = np.clip(np.rint(q[:, 1]).astype(np.int64), 0, h - 1)
-        cs = np.concatenate([[0], np.cumsum(ok_px[v, u])])
+        cs = np.concatenate([[0], np.cumsum(ok_map[v, u])])
         return t_lo, n_s, start, cs, ok
 
-    prof_long = profiles(long_lines)
-    prof_short = profiles(short_lines)
+    prof_long = profiles(long_lines, ok_px)
+    prof_short = profiles(short_lines, ok_short_px)
 
     def support_many(prof, line_idx: np.ndarray, ta: np.ndarray, tb: np.ndarray) -> np.ndarray:
         t_lo, n_s, start, cs, ok = prof
