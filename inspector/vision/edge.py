@@ -229,7 +229,7 @@ class EdgeParams:
 # (modules warm and bright, frames and gaps cool and dark); measured in docs/edge_method.md.
 EDGE_PRESETS: dict[str, dict] = {
     "rgb": {},
-    "thermal": {"ridge_kernel_px": 1, "ridge_polarity": "dark", "outer_frame_frac": 1.0, "long_weight_min": 60},
+    "thermal": {"ridge_kernel_px": 1, "ridge_polarity": "dark", "outer_frame_frac": 1.0, "long_weight_min": 30},
 }
 
 
