@@ -966,7 +966,10 @@ def _neighbour_size_filter(cells, quads, ratio_max: float) -> np.ndarray:
     keep = np.ones(n, bool)
     if n == 0:
         return keep
-    sizes = np.array([_quad_size(q) for q in quads])
+    q = np.asarray(quads, float).reshape(-1, 4, 2)
+    sizes = np.column_stack([
+        0.5 * (np.linalg.norm(q[:, 1] - q[:, 0], axis=1) + np.linalg.norm(q[:, 2] - q[:, 3], axis=1)),
+        0.5 * (np.linalg.norm(q[:, 3] - q[:, 0], axis=1) + np.linalg.norm(q[:, 2] - q[:, 1], axis=1))])
     for key_idx, dim in (((0, 2), 0), ((1, 3), 1)):
         groups: dict[tuple[int, int], list[int]] = {}
         for i, c in enumerate(cells):

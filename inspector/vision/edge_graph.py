@@ -781,6 +781,15 @@ def segment_support(dist_px: np.ndarray, p: np.ndarray, q: np.ndarray, near_px: 
     return float(np.mean(dist_px[v, u] <= near_px))
 
 
+def _consecutive_alive(alive_mask: np.ndarray, t: np.ndarray):
+    """Consecutive alive entries along each row of (alive_mask, t) by t: (row, col_a, col_b)."""
+    order = np.argsort(np.where(alive_mask, t, np.inf), axis=1, kind="stable")
+    al = np.take_along_axis(alive_mask, order, axis=1)
+    valid = al[:, :-1] & al[:, 1:]
+    r, k = np.nonzero(valid)
+    return r, order[r, k], order[r, k + 1]
+
+
 def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: np.ndarray,
                      near_px: float, min_support: float, margin_px: float = 1.0,
                      max_rounds: int = 4, short_extents: np.ndarray | None = None,
@@ -836,20 +845,18 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
         alive &= (t_long >= lo[:, None]) & (t_long <= hi[:, None])
     if short_weights is not None and min_separation_px > 0:
         wts = np.asarray(short_weights, float)
-        for i in range(la):
-            js = np.flatnonzero(alive[i])
-            js = js[np.argsort(t_long[i, js])]
-            for j0, j1 in zip(js[:-1], js[1:]):
-                if alive[i, j0] and alive[i, j1] and abs(t_long[i, j1] - t_long[i, j0]) < min_separation_px:
-                    alive[i, j0 if wts[j0] < wts[j1] else j1] = False
+        i, j0, j1 = _consecutive_alive(alive, t_long)
+        close = np.abs(t_long[i, j1] - t_long[i, j0]) < min_separation_px
+        for a, b0, b1 in zip(i[close], j0[close], j1[close]):  # in order: a kill affects the next pair
+            if alive[a, b0] and alive[a, b1]:
+                alive[a, b0 if wts[b0] < wts[b1] else b1] = False
     if long_weights is not None and min_separation_px > 0:
         wtl = np.asarray(long_weights, float)
-        for j in range(lb):
-            is_ = np.flatnonzero(alive[:, j])
-            is_ = is_[np.argsort(t_short[is_, j])]
-            for i0, i1 in zip(is_[:-1], is_[1:]):
-                if alive[i0, j] and alive[i1, j] and abs(t_short[i1, j] - t_short[i0, j]) < min_separation_px:
-                    alive[i0 if wtl[i0] < wtl[i1] else i1, j] = False
+        j, i0, i1 = _consecutive_alive(alive.T, t_short.T)
+        close = np.abs(t_short[i1, j] - t_short[i0, j]) < min_separation_px
+        for b, a0, a1 in zip(j[close], i0[close], i1[close]):
+            if alive[a0, b] and alive[a1, b]:
+                alive[a0 if wtl[a0] < wtl[a1] else a1, b] = False
     ok_px = dist_px <= near_px
     ok_short_px = ok_px if dist_short_px is None else dist_short_px <= near_px
 
@@ -885,19 +892,11 @@ def build_line_graph(long_lines: np.ndarray, short_lines: np.ndarray, dist_px: n
         num = cs[np.where(good, s0 + i1 + 1, 0)] - cs[np.where(good, s0 + i0, 0)]
         return np.where(good, num / np.maximum(i1 + 1 - i0, 1), 0.0)
 
-    def consecutive(alive_mask: np.ndarray, t: np.ndarray):
-        """Consecutive alive vertices along each row of (alive_mask, t): (row, col_a, col_b)."""
-        order = np.argsort(np.where(alive_mask, t, np.inf), axis=1, kind="stable")
-        al = np.take_along_axis(alive_mask, order, axis=1)
-        valid = al[:, :-1] & al[:, 1:]
-        r, k = np.nonzero(valid)
-        return r, order[r, k], order[r, k + 1]
-
     def edges_of(alive_mask: np.ndarray):
         """Supported edges: (A endpoints (E, 2), B endpoints (E, 2), support (E,)), long first."""
-        i, j0, j1 = consecutive(alive_mask, t_long)
+        i, j0, j1 = _consecutive_alive(alive_mask, t_long)
         s_l = support_many(prof_long, i, t_long[i, j0], t_long[i, j1])
-        j, i0, i1 = consecutive(alive_mask.T, t_short.T)
+        j, i0, i1 = _consecutive_alive(alive_mask.T, t_short.T)
         s_s = support_many(prof_short, j, t_short[i0, j], t_short[i1, j])
         kl, ks = s_l >= min_support, s_s >= min_support
         a = np.concatenate([np.column_stack([i[kl], j0[kl]]), np.column_stack([i0[ks], j[ks]])])
