@@ -165,7 +165,18 @@ def test_ten_modules_on_four_benches_start_at_gaps_with_closeups_at_the_gsd_targ
     print(f"\nPPA2 10 modules / benches 3,4,6,7: re-inspection {ten.plan.total_distance_m:.1f} m "
           f"(closed loop {ten.plan.inspection_distance_m:.1f} + transit {ten.plan.transit_distance_m:.1f}), "
           f"full-row mission {full.total_distance_m:.1f} m, ratio {ten.plan.total_distance_m / full.total_distance_m:.3f}")
-    assert ten.plan.total_distance_m < full.total_distance_m
+    # the issue's goal: less than half the full-row mission flown from the same home under the same rules
+    assert np.allclose(ten.plan.home_m, full.home_m)
+    assert ten.plan.total_distance_m < 0.5 * full.total_distance_m
+    # the segments' pass at the re-inspection standoff obeys the planner's row rules
+    for row_plan in ten.plan.rows:
+        assert row_plan.standoff_m == pytest.approx(ReinspectionParams().pass_standoff_m)
+        assert row_plan.view_angle_deg <= p.max_view_angle_deg
+        assert row_plan.glare_margin_deg >= p.glare_margin_deg and row_plan.shadow_margin_deg >= p.shadow_margin_deg
+    # a segment ends at its last close-up (cover="targets")
+    for s in ten.segments:
+        last = next(c for c in ten.closeups if c.module_id == s.targets[-1])
+        assert np.allclose(s.end_m, last.viewpoint_m) and s.waypoints[-1].kind == "end"
 
 
 def _sun(rp, cfg, t_s):
@@ -177,12 +188,59 @@ def _sun(rp, cfg, t_s):
     return pl.sun_at(cfg.mission.time + timedelta(seconds=t_s)).direction_enu
 
 
+# worst case: targets on both end benches of the row
+WORST = ("1-0-0-3", "1-0-1-12", "1-0-0-20", "1-3-0-5", "1-3-1-6", "1-6-0-11", "1-6-1-2", "1-6-0-21", "1-9-1-9",
+         "1-9-0-19")
+
+
 def test_spread_benches_distance_is_reported(mission):
+    from inspector.mission.reinspection import ReinspectionPlanner
+
     cfg, rp, full = mission
-    r = rp.plan(SPREAD, cfg.mission.time)
-    assert r.ok and [s.anchor_type for s in r.segments] == ["bench_gap"] * 4
-    print(f"\nPPA2 10 modules / benches 1,3,6,8: re-inspection {r.plan.total_distance_m:.1f} m, "
-          f"full-row mission {full.total_distance_m:.1f} m, ratio {r.plan.total_distance_m / full.total_distance_m:.3f}")
+    old = ReinspectionPlanner(rp.plant, rp.camera, rp.params, ReinspectionParams(pass_standoff_m=0, cover="benches"))
+    for name, ids in (("benches 1,3,6,8", SPREAD), ("benches 0,3,6,9 (worst)", WORST)):
+        r = rp.plan(ids, cfg.mission.time)
+        assert r.ok and [s.anchor_type for s in r.segments] == ["bench_gap"] * 4
+        assert len(r.closeups) == 10
+        ratio = r.plan.total_distance_m / full.total_distance_m
+        print(f"\nPPA2 10 modules / {name}: re-inspection {r.plan.total_distance_m:.1f} m "
+              f"(closed loop {r.plan.inspection_distance_m:.1f} + transit {r.plan.transit_distance_m:.1f}), "
+              f"full-row mission {full.total_distance_m:.1f} m, ratio {ratio:.3f}")
+        # shorter than whole benches at the mission standoff (with targets at both row ends it is
+        # about the full row's distance: docs/reinspection.md)
+        assert r.plan.total_distance_m < old.plan(ids, cfg.mission.time).plan.total_distance_m
+
+
+def test_cover_benches_mission_standoff_reproduces_whole_bench_segments(mission):
+    from inspector.mission.reinspection import ReinspectionPlanner
+
+    cfg, rp, full = mission
+    old = ReinspectionPlanner(rp.plant, rp.camera, rp.params, ReinspectionParams(pass_standoff_m=0, cover="benches"))
+    r = old.plan(TEN, cfg.mission.time)
+    gaps = {(g.bench_a, g.bench_b): g for g in rp.plant.bench_gaps(1)}
+    for s in r.segments:
+        assert r.plan.rows[s.index].standoff_m == pytest.approx(23.0)
+        # the segment runs on to the far boundary: the gap on the other side of its benches
+        lo, hi = min(s.benches), max(s.benches)
+        far = (hi, hi + 1) if s.anchor_benches == (lo - 1, lo) else (lo - 1, lo)
+        ends = [np.asarray(s.start_m), np.asarray(s.end_m)]
+        along = [float(np.dot(e - gaps[ab].center_m, rp.plant.row_axis(1))) for e, ab in zip(ends, (s.anchor_benches, far))]
+        assert np.allclose(along, 0.0, atol=0.1)  # the pass line follows the row ends, not the horizontal axis
+    new = rp.plan(TEN, cfg.mission.time)
+    assert new.plan.total_distance_m < r.plan.total_distance_m
+
+
+def test_pass_standoff_breaking_the_rules_falls_back_to_the_mission_standoff(mission):
+    from inspector.mission.reinspection import ReinspectionPlanner
+
+    cfg, rp, _ = mission
+    # at 5 m the bench does not fit bench_fill_max of the image: the row rule refuses the pass
+    r = ReinspectionPlanner(rp.plant, rp.camera, rp.params, ReinspectionParams(pass_standoff_m=5.0)).plan(
+        ("1-3-0-3",), cfg.mission.time)
+    assert r.ok and r.plan.rows[0].standoff_m == pytest.approx(23.0)
+    assert any("flown at the mission's 23 m" in w for w in r.plan.warnings)
+    with pytest.raises(PlanningError, match="cover"):
+        ReinspectionParams(cover="all")
 
 
 def test_bench_end_only_when_it_is_the_nearer_start(mission):
@@ -271,21 +329,22 @@ def test_unreachable_gsd_is_refused_with_reason(mission):
 
 
 def test_association_from_a_planned_gap_start_on_ppa2(mission, ten):
-    """Fly the first segment of the plan (anchor at a bench gap, pass, dive towards the first
-    close-up) with a GNSS-offset predicted pose through Associator(init="gap"); score ids on truth."""
+    """Fly the first segment's pass line (anchor at a bench gap, 12 m re-inspection standoff) for
+    120 frames in its flight direction with a GNSS-offset predicted pose through
+    Associator(init="gap"); score ids on truth. (The dives to the close-ups are not part of it:
+    docs/reinspection.md gives the measured association during dives.)"""
     from tests import scenes
     from inspector.vision.association import Associator
 
     plant = mission[1].plant
     cam = scenes.small_camera()
     seg = ten.segments[0]
-    poses = []
-    for leg in segment_legs(seg, ten.closeups):
-        if isinstance(leg, Hold):
-            break
-        for k in range(int(leg.length_m / 0.33)):
-            poses.append(Pose(camera_rotation_from_gimbal(leg.yaw_deg, leg.gimbal_pitch_deg, 0.0), leg.point_at(k * 0.33)))
-    poses = poses[:45]
+    row_plan = ten.plan.rows[seg.index]
+    assert row_plan.standoff_m == pytest.approx(ReinspectionParams().pass_standoff_m)
+    axis = np.asarray(plant.row_axis(seg.row), float)
+    axis = seg.direction * axis / np.linalg.norm(axis)
+    r_wc = camera_rotation_from_gimbal(row_plan.yaw_deg, row_plan.gimbal_pitch_deg, 0.0)
+    poses = [Pose(r_wc, np.asarray(seg.start_m) + k * 0.33 * axis) for k in range(120)]
     assoc = Associator(plant, cam, seg.row, segment_association_params(seg))
     rng = np.random.default_rng(5)
     gnss_offset_m = np.array([1.5, -1.0, 0.8])  # the predicted pose carries a GNSS/model offset
@@ -309,7 +368,7 @@ def test_association_from_a_planned_gap_start_on_ppa2(mission, ten):
     print(f"\nassociation from gap {seg.anchor_benches}: {ok} correct, {bad} wrong ({ok / max(1, ok + bad):.4%})")
     assert status[0] == "initialised"  # the gap at the image centre initialises in the first frame
     assert "uninitialised" not in status and "lost" not in status
-    assert ok > 1500
+    assert ok > 4000
     assert ok / (ok + bad) >= 0.999
 
 

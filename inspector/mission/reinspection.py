@@ -59,7 +59,6 @@ from inspector.mission.planner import (
     PlannerParams,
     RowPlan,
     evaluate_viewpoint,
-    order_rows,
     transit_legs,
 )
 from inspector.mission.sun import angle_between_deg
@@ -269,6 +268,14 @@ class ReinspectionParams:
     min_hold_s : settle time at a close-up before patches count [s]
     max_hold_s : give up a close-up after this long (then continue, the module is reported missing) [s]
     dive_merge_m : targets of a segment closer than this along the row share one dive [m]
+    pass_standoff_m : standoff of the segments' pass (anchor confirmation and closed-loop tracking
+        between the dives; 15 m: on PPA2 the association's gap initialisation was measured
+        correct at 15 and 16 m and off by one column at 12, 14 and 18 m from some gaps, see
+        docs/reinspection.md); checked by the
+        planner's row rules, a row that breaks them is flown at the mission's standoff; 0 = the
+        mission's standoff [m]
+    cover : "targets" (a segment ends at its last close-up) or "benches" (it runs on to the far
+        bench boundary, refreshing the whole benches at the pass standoff)
     view_step_deg : sampling of the close-up view direction (angle from the normal) [deg]
     azimuth_step_deg : sampling of the direction around the normal [deg]
     pass_pull : weight of the angle to the row pass direction in the close-up choice [-]
@@ -282,6 +289,8 @@ class ReinspectionParams:
     min_hold_s: float = 1.0
     max_hold_s: float = 15.0
     dive_merge_m: float = 30.0
+    pass_standoff_m: float = 15.0
+    cover: str = "targets"
     view_step_deg: float = 2.5
     azimuth_step_deg: float = 15.0
     pass_pull: float = 0.3
@@ -296,6 +305,11 @@ class ReinspectionParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise PlanningError(f"reinspection.{name} = {v!r} must be a number >= 0")
+        if not (isinstance(self.pass_standoff_m, (int, float)) and math.isfinite(self.pass_standoff_m)
+                and self.pass_standoff_m >= 0):
+            raise PlanningError(f"reinspection.pass_standoff_m = {self.pass_standoff_m!r} must be a number >= 0")
+        if self.cover not in ("targets", "benches"):
+            raise PlanningError(f"reinspection.cover = {self.cover!r} must be 'targets' or 'benches'")
         if not (0 < self.closeup_gsd_margin <= 1):
             raise PlanningError(f"reinspection.closeup_gsd_margin = {self.closeup_gsd_margin!r} must be in (0, 1]")
         if not (0 < self.closeup_fill_max <= 1):
@@ -491,6 +505,81 @@ class _RowLine:
         return self.left + s * self.u + self.offset
 
 
+# --------------------------------------------------------------------------- segment order
+
+
+def _tour_cost(seq: Sequence[tuple[int, int]], starts: np.ndarray, finishes: np.ndarray, home: np.ndarray) -> float:
+    """Transit length of a tour as `transit_legs` flies it: climb above home then straight to the
+    first start, straight between segments, level to above home then down [m]."""
+    total, p = 0.0, None
+    for i, d in seq:
+        e = 0 if d > 0 else 1
+        a = starts[i, e]
+        total += (abs(a[2] - home[2]) + float(np.linalg.norm(a[:2] - home[:2]))) if p is None \
+            else float(np.linalg.norm(a - p))
+        total += float(np.linalg.norm(finishes[i, e] - a))
+        p = finishes[i, e]
+    if p is not None:
+        total += float(np.linalg.norm(p[:2] - home[:2])) + abs(p[2] - home[2])
+    return total
+
+
+def order_segments(starts_m, finishes_m, home_m) -> list[tuple[int, int]]:
+    """Order the segments and pick their directions for the shortest flight from home and back.
+
+    Unlike `order_rows`, a segment flown the other way need not end where it started: with
+    ``cover="targets"`` it ends at its last close-up.
+
+    Parameters
+    ----------
+    starts_m, finishes_m : (N, 2, 3) per segment where it starts and where it ends, index 0 when flown
+        in +column direction, 1 when flown in -column direction [m]
+    home_m : (3,) take-off and landing point [m]
+
+    Returns
+    -------
+    [(segment_index, direction), ...] in flight order. Exact (every order and direction) for N <= 5,
+    else nearest neighbour improved by moving and flipping single segments.
+    """
+    st = np.asarray(starts_m, float).reshape(-1, 2, 3)
+    fi = np.asarray(finishes_m, float).reshape(-1, 2, 3)
+    home = np.asarray(home_m, float).reshape(3)
+    n = len(st)
+    if n == 0:
+        return []
+    if n <= 5:
+        from itertools import permutations, product
+
+        best, best_c = None, float("inf")
+        for perm in permutations(range(n)):
+            for dirs in product((1, -1), repeat=n):
+                s = list(zip(perm, dirs))
+                c = _tour_cost(s, st, fi, home)
+                if c < best_c - 1e-9:
+                    best, best_c = s, c
+        return best
+    left, seq, p = set(range(n)), [], home
+    while left:
+        _, i, d = min((float(np.linalg.norm(st[i, 0 if d > 0 else 1] - p)), i, d) for i in left for d in (1, -1))
+        seq.append((i, d))
+        p = fi[i, 0 if d > 0 else 1]
+        left.remove(i)
+    best_c = _tour_cost(seq, st, fi, home)
+    improved = True
+    while improved:
+        improved = False
+        for a in range(n):
+            for b in range(n):
+                for flip in (1, -1):
+                    s = list(seq)
+                    i, d = s.pop(a)
+                    s.insert(b, (i, d * flip))
+                    c = _tour_cost(s, st, fi, home)
+                    if c < best_c - 1e-9:
+                        seq, best_c, improved = s, c, True
+    return seq
+
+
 # --------------------------------------------------------------------------- planner
 
 
@@ -584,9 +673,21 @@ class ReinspectionPlanner:
         return best
 
     # ------------------------------------------------------------ the plan
+    def _pass_planners(self, rows: list[int]) -> tuple[Planner, Planner | None]:
+        """The planner for the segments' pass (at `pass_standoff_m`) and the mission's own (the
+        fallback for rows the lower pass cannot fly under the rules); None when they coincide."""
+        p, x = self.params, self.rp.pass_standoff_m
+        base = Planner(self.plant, self.camera, p, rows=rows, home_m=self.home_m, mission=self.mission)
+        if x <= 0 or x == p.standoff_m:
+            return base, None
+        if x > p.standoff_max_m:
+            raise PlanningError(f"reinspection.pass_standoff_m = {x} exceeds planner.standoff_max_m = {p.standoff_max_m}")
+        low = replace(p, standoff_m=float(x), standoff_min_m=min(p.standoff_min_m, float(x)))
+        return Planner(self.plant, self.camera, low, rows=rows, home_m=self.home_m, mission=self.mission), base
+
     def plan(self, targets: TargetList | Sequence[str], when: datetime) -> ReinspectionPlan:
         """Plan the re-inspection of `targets` starting at `when` (timezone-aware)."""
-        plant, p, rp = self.plant, self.params, self.rp
+        plant, rp = self.plant, self.rp
         ids = tuple(targets.ids) if isinstance(targets, TargetList) else tuple(targets)
         if not ids:
             raise PlanningError("no modules to re-inspect")
@@ -594,14 +695,27 @@ class ReinspectionPlanner:
             plant.index(mid)
         mods = [plant.module(mid) for mid in ids]
         rows = sorted({m.row for m in mods})
-        planner = Planner(plant, self.camera, p, rows=rows, home_m=self.home_m, mission=self.mission)
+        planner, fallback = self._pass_planners(rows)
         base = planner.plan(when)
+        warnings = list(base.warnings)
+        row_plans_by_row = {x.row: x for x in base.rows}
+        refusals_rows = list(base.refusals)
+        if fallback is not None and base.refusals:
+            fb = fallback.plan(when)
+            for x in fb.rows:
+                if x.row not in row_plans_by_row:
+                    row_plans_by_row[x.row] = x
+                    warnings.append(f"row {x.row}: the {rp.pass_standoff_m:g} m re-inspection pass breaks the rules "
+                                    f"({base.refusal_message()}); flown at the mission's {x.standoff_m:g} m")
+            refusals_rows = [r for r in base.refusals if r.row not in row_plans_by_row]
+            base = replace(base, refusals=tuple(refusals_rows))
+        p = base.params
         home = np.asarray(planner.home_m, float)
 
         # segments: maximal runs of consecutive target benches per row (plannable rows only)
         seg_defs = []  # (row, [bench indices ascending])
         for r in rows:
-            if r not in {x.row for x in base.rows}:
+            if r not in row_plans_by_row:
                 continue
             order = [b.bench for b in plant.benches(r)]
             want = sorted({m.bench for m in mods if m.row == r}, key=order.index)
@@ -616,7 +730,8 @@ class ReinspectionPlanner:
             if run:
                 seg_defs.append((r, run))
 
-        lines = {r.row: _RowLine(planner.geometry[r.row].left_m, planner.geometry[r.row].right_m, r) for r in base.rows}
+        lines = {r: _RowLine(planner.geometry[r].left_m, planner.geometry[r].right_m, x)
+                 for r, x in row_plans_by_row.items()}
         bounds = []  # per segment: ((point_m, anchor_type, benches) left, (...) right)
         for r, run in seg_defs:
             bs = plant.benches(r)
@@ -630,9 +745,19 @@ class ReinspectionPlanner:
             right = ((plant.bench(r, b1).right_end_m, "bench_end", (b1, b1)) if next_b is None
                      else (gaps[(b1, next_b)].center_m, "bench_gap", (b1, next_b)))
             bounds.append((left, right))
-        ends = np.array([[lines[r].camera(lines[r].s_of(lb[0])), lines[r].camera(lines[r].s_of(rb[0]))]
-                         for (r, _), (lb, rb) in zip(seg_defs, bounds)]).reshape(-1, 2, 3)
-        seq = order_rows(ends, home) if len(ends) else []
+        # per segment and direction (index 0: +1, 1: -1): where it starts and where it ends
+        starts = np.zeros((len(seg_defs), 2, 3))
+        finishes = np.zeros((len(seg_defs), 2, 3))
+        for k, ((r, run), (lb, rb)) in enumerate(zip(seg_defs, bounds)):
+            line = lines[r]
+            s_l, s_r = line.s_of(lb[0]), line.s_of(rb[0])
+            s_t = [line.s_of(plant.centers_m[plant.index(m.id)]) for m in mods if m.row == r and m.bench in run]
+            starts[k] = [line.camera(s_l), line.camera(s_r)]
+            if rp.cover == "benches":
+                finishes[k] = [line.camera(s_r), line.camera(s_l)]
+            else:  # the segment ends at its last close-up, near the pass point of the last target
+                finishes[k] = [line.camera(max(s_t)), line.camera(min(s_t))]
+        seq = order_segments(starts, finishes, home)
 
         segments: list[SegmentPlan] = []
         closeups: list[CloseupPlan] = []
@@ -644,12 +769,12 @@ class ReinspectionPlanner:
         for si, (k, direction) in enumerate(seq):
             r, run = seg_defs[k]
             line = lines[r]
-            base_rp = base.row_plan(r)
+            base_rp = row_plans_by_row[r]
             (lp, lt, lb), (rpnt, rt, rb) = bounds[k]
             s_l, s_r = line.s_of(lp), line.s_of(rpnt)
             s_a, s_b = (s_l, s_r) if direction > 0 else (s_r, s_l)
             a_type, a_benches = (lt, lb) if direction > 0 else (rt, rb)
-            start, end = line.camera(s_a), line.camera(s_b)
+            start = line.camera(s_a)
             if first_leg:
                 t += (abs(start[2] - pos[2]) + math.dist(pos[:2], start[:2])) / p.transit_speed_m_s
                 first_leg = False
@@ -669,11 +794,12 @@ class ReinspectionPlanner:
                     dives[-1].append((m, s_m))
                 else:
                     dives.append([(m, s_m)])
-            for dive in dives:
+            for di, dive in enumerate(dives):
                 s_in, s_out = dive[0][1], dive[-1][1]
                 p_in = line.camera(s_in)
                 t += abs(s_in - cur_s) / base_rp.speed_m_s
-                wps.append(Waypoint("pass", _vec(p_in), yaw, pitch, base_rp.speed_m_s))
+                if abs(s_in - cur_s) > 1e-6:
+                    wps.append(Waypoint("pass", _vec(p_in), yaw, pitch, base_rp.speed_m_s))
                 cur, cur_s = p_in, s_in
                 for m, s_m in dive:
                     sun_t = planner.sun_at(when + timedelta(seconds=t))
@@ -702,13 +828,21 @@ class ReinspectionPlanner:
                     wps.append(Waypoint("closeup", _vec(vp), cyaw, cpitch, rp.closeup_speed_m_s, m.id))
                     t += rp.max_hold_s
                     cur = vp
+                if rp.cover == "targets" and di == len(dives) - 1:
+                    break  # the segment ends at its last close-up: the transit leaves from there
                 p_out = line.camera(s_out)
-                if not np.allclose(cur, p_in) or not np.isclose(s_out, s_in):
+                if not np.allclose(cur, p_out):
                     t += float(np.linalg.norm(p_out - cur)) / rp.closeup_speed_m_s
                     wps.append(Waypoint("pass", _vec(p_out), yaw, pitch, rp.closeup_speed_m_s))
                 cur, cur_s = p_out, s_out
-            t += abs(s_b - cur_s) / base_rp.speed_m_s
-            wps.append(Waypoint("end", _vec(end), yaw, pitch, base_rp.speed_m_s))
+            if rp.cover == "benches":
+                t += abs(s_b - cur_s) / base_rp.speed_m_s
+                end = line.camera(s_b)
+                wps.append(Waypoint("end", _vec(end), yaw, pitch, base_rp.speed_m_s))
+            else:
+                end = np.asarray(cur, float)
+                last = wps[-1]
+                wps.append(Waypoint("end", _vec(end), last.yaw_deg, last.gimbal_pitch_deg, last.speed_m_s))
             length = _dist([w.position_m for w in wps])
             seg = SegmentPlan(index=si, row=r, benches=tuple(run if direction > 0 else run[::-1]), direction=direction,
                               anchor_type=a_type, anchor_benches=a_benches, start_m=_vec(start), end_m=_vec(end),
@@ -718,12 +852,13 @@ class ReinspectionPlanner:
             row_plans.append(self._segment_row_plan(base_rp, seg, run, direction))
             pos = end
 
-        legs = transit_legs(row_plans, home, self.params.transit_speed_m_s)
+        legs = transit_legs(row_plans, home, p.transit_speed_m_s)
         insp = float(sum(s.length_m for s in segments))
         trans = float(sum(leg.distance_m for leg in legs))
         dur = float(sum(s.duration_s for s in segments) + sum(leg.duration_s for leg in legs))
         plan = replace(base, rows=tuple(row_plans), transit=tuple(legs), inspection_distance_m=insp,
-                       transit_distance_m=trans, total_distance_m=insp + trans, total_duration_s=dur)
+                       transit_distance_m=trans, total_distance_m=insp + trans, total_duration_s=dur,
+                       warnings=tuple(warnings))
         return ReinspectionPlan(plan, tuple(segments), tuple(closeups), ids, tuple(refusals), rp)
 
     def _segment_row_plan(self, base: RowPlan, seg: SegmentPlan, run: list[int], direction: int) -> RowPlan:
