@@ -189,6 +189,11 @@ def onnx_session(path: str | Path, threads: int = 2) -> Any:
     so = ort.SessionOptions()
     so.intra_op_num_threads = int(threads)
     so.inter_op_num_threads = 1
+    # onnxruntime's idle workers spin after each run and steal the second core from the CV
+    # stages that follow (measured: CV right after inference 131-135 ms wall with spinning,
+    # 53-67 ms without, on the loaded 2-core machine). Inference is a few ms: let them sleep.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
