@@ -17,7 +17,7 @@ flight:
      `Planner` (same sun, glare, shadow and view-angle rules);
    - a segment's ends are the boundaries of its benches: a bench gap, or the row's bench end for
      the first/last bench. The segments are ordered and their directions chosen by the planner's
-     exact tour optimisation (`order_rows`); a segment starts at the end the tour reaches first,
+     tour optimisation (`order_segments`); a segment starts at the end the tour reaches first,
      so it starts at a bench end only when that end is the nearer one (or the only one);
    - per target a close-up viewpoint: the oblique GSD (``1000 * distance / (fx * cos(view))``)
      at `closeup_gsd_margin` x the target, the direction the one with the smallest view angle
