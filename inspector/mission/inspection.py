@@ -33,7 +33,25 @@ from inspector.types import Detections, Pose
 from inspector.vision.anchors import AnchorParams
 from inspector.vision.association import AssociationParams, Associator
 
-MISSION_END_MODULE_DIST = 0.02  # see FramePipeline.anchor_params
+
+
+def mission_anchor_params(detector_name: str) -> AnchorParams:
+    """Anchor parameters of the mission's association for a detector.
+
+    The bench-end test's grey-level histogram cue (the patch beyond an end must not look like a
+    module) guards against an end column the detector missed. With the learned detectors it is
+    no usable cue on the rendered plants: on U-Net PPA1 frames true ends scored 0.23-0.33 against
+    the modules (the next module of an interior one 0.09-0.23, p99), on PPB one line of five
+    0.04 (dark grass), so the default 0.3 rejected every end; their misses are rare (99.9-100 %
+    detection success on fresh ppa1/ppb replicas, weights/MODEL_CARD.md), so only the geometric
+    evidence is kept (nothing detected within 2 pitches beyond, every line ending at the same
+    column, inside the image), with the N-of-2N confirmation and the later gap re-checks. The
+    edge method misses end columns (an off-by-one start on the short mission without the cue):
+    it keeps the anchors' default.
+    """
+    if detector_name.startswith(("unet", "yolo")):
+        return AnchorParams(end_module_dist=0.02)
+    return AnchorParams()
 from inspector.vision.patches import PatchParams, PatchStore, module_patch
 
 
@@ -209,13 +227,7 @@ class FramePipeline:
         self.n_frames = 0
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
-        # bench-end test of the anchors: the grey-level histogram of the patch beyond a row end is no
-        # reliable cue on the rendered plants: on U-Net PPA1 frames true ends score 0.23-0.33 against
-        # the modules (interior next modules 0.09-0.23 p99), on PPB one of five lines 0.04 (dark grass);
-        # the anchors' default 0.3 rejected every end. The mission keeps only the geometric evidence
-        # (no detection within 2 pitches beyond, every line ending at the same column, inside the image)
-        # plus the N-of-2N confirmation with a plausible PnP pose and the later gap re-checks.
-        self.anchor_params = AnchorParams(end_module_dist=MISSION_END_MODULE_DIST)
+        self.anchor_params = mission_anchor_params(getattr(detector, "name", ""))
         self.reanchor_rejected_n = 4  # this many rejected PnP poses in a row drop the tracks [-]
         self._n_rejected = 0
         self.reanchor_gap_s = 1.0  # frame gaps longer than this may reset the tracks [s]
