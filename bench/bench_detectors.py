@@ -3,7 +3,10 @@
     .venv/bin/python -m bench.bench_detectors [--repeat 100]
 
 For every model in weights/manifest.toml (unet, preseg, yolo) reports median and p95 of the
-pre, infer, post and total stages [ms] on a 1920x1080 PV scene, after 5 warm-up frames.
+pre, infer, post and total stages [ms] on a 1920x1080 PV scene, after 5 warm-up frames,
+plus the process CPU time per call (all threads; ``cpu_ms``) and the 1-minute load average
+before and after (wall-clock times on a shared, loaded machine overstate the latency; CPU
+time per frame does not depend on the other jobs as much).
 Targets (issue 3): U-Net <= 15 ms median and <= 25 ms p95 total, YOLO <= 60 ms median.
 Models absent from the manifest are reported as {"available": false, "reason": ...}.
 """
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -72,15 +76,22 @@ def _bench(name: str, repeat: int = 100, threads: int = 2) -> dict:
     for _ in range(5):
         run()
     stages: dict[str, list[float]] = {}
+    cpu: list[float] = []
     n_det = None
+    load0 = os.getloadavg()[0]
     for _ in range(repeat):
+        c0 = time.process_time()
         t = run()
+        cpu.append((time.process_time() - c0) * 1e3)
         for k, v in t.items():
             stages.setdefault(k, []).append(v)
+    load1 = os.getloadavg()[0]
     if name != "preseg":
         n_det = len(det.detect(img).modules)
     out = {"available": True, "input": "1920x1080", "threads": threads, "repeat": repeat,
-           "stages": {k: _stats(v) for k, v in stages.items()}, "detections": n_det}
+           "stages": {k: _stats(v) for k, v in stages.items()}, "cpu_ms": _stats(cpu),
+           "load_avg_1min": [round(load0, 2), round(load1, 2)], "cpu_count": os.cpu_count(),
+           "detections": n_det}
     if name in TARGETS:
         tot = out["stages"]["total"]
         out["targets"] = TARGETS[name]

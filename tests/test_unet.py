@@ -198,10 +198,10 @@ def _iou_matches(dets, quads, min_iou=0.5):
 
 @pytest.fixture(scope="module")
 def rendered_flight(tmp_path_factory):
-    """Two frames of fresh ppa1 and ppb replicas (seed 4242, not used in training)."""
+    """Two frames of fresh ppa1, ppb and ppa2 replicas (seed 4242, not used in training)."""
     dataset = pytest.importorskip("sitl.dataset")
     out = []
-    for name in ("ppa1", "ppb"):
+    for name in ("ppa1", "ppb", "ppa2"):
         folder = tmp_path_factory.mktemp(name) / name
         dataset.make_flight(name, folder, seed=4242, frames=2, progress=False)
         out.append(folder)
@@ -223,22 +223,26 @@ def _frames_with_truth(folder):
 
 @pytest.mark.skipif(_shipped("unet") is None, reason="no shipped U-Net weights in weights/manifest.toml")
 def test_shipped_unet_detects_rendered_modules(rendered_flight):
+    # regression floors per replica, below the measured rates (weights/MODEL_CARD.md): PPA2 at
+    # 23 m (small far-row modules, merged neighbours, saturated sun reflection) is ~82 % on 40
+    # frames and ~74 % on these two, short of the issue's 99 % target
+    floor = {"ppa1": 0.95, "ppb": 0.95, "ppa2": 0.65}
     det = UNetDetector(threads=1)
-    found = possible = fp = 0
-    for folder in rendered_flight:
+    for folder in rendered_flight:  # each replica on its own
+        found = possible = 0
         for img, quads in _frames_with_truth(folder):
             dets = det.detect(img)
-            k, f = _iou_matches(dets.modules, quads)
-            found, possible, fp = found + k, possible + len(quads), fp + f
-    assert possible > 50
-    assert found / possible >= 0.95, (found, possible)
+            k, _ = _iou_matches(dets.modules, quads)
+            found, possible = found + k, possible + len(quads)
+        assert possible > 20, folder.name
+        assert found / possible >= floor[folder.name], (folder.name, found, possible)
 
 
 @pytest.mark.skipif(_shipped("preseg") is None, reason="no shipped pre-segmentation weights")
 def test_shipped_preseg_covers_the_visible_modules(rendered_flight):
     pre = PreSegmenter(threads=1)
     inside = total = 0
-    for folder in rendered_flight:
+    for folder in rendered_flight[:2]:  # ppa1, ppb
         for img, quads in _frames_with_truth(folder):
             m = pre.mask(img)
             for q in quads:

@@ -99,6 +99,10 @@ def write_model_card(out_dir: str | Path) -> Path:
                    if t.get("label_erosion_frac") else
                    f"- label erosion: {t.get('label_erosion_px', 0)} px at content resolution"),
                   f"- post-processing defaults: {e.postprocess}",
+                  *([f"- post-processing calibrated on the validation images: `{t['postprocess_calibration']}` "
+                     f"(raw sigmoid threshold {t.get('calibrated_raw_threshold')} folded into the graph as a "
+                     f"logit offset {t.get('threshold_offset', 0.0):.4f}, so the exported net is thresholded at 0.8)"]
+                    if t.get("postprocess_calibration") else []),
                   "- validation metrics: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                                       for k, v in t.get("metrics", {}).items()),
                   ""]

@@ -11,7 +11,8 @@ matches (IoU >= 0.5) no true module at all. Besides the fully visible modules of
 visible.csv, the truth includes every module of the TRUE plant (``truth/plant_truth.geojson``
 with the true camera pose: ``truth/poses.csv`` mapped through ``truth/offset.json``) that is
 in front of the camera and partly inside the frame, its projected quad clipped to the image
-rectangle (border-cut modules). Occlusion is not modelled for these extra modules, so a
+rectangle (border-cut modules); the detection is clipped to the image the same way before
+the IoU (a box grown past the border cannot be checked there). Occlusion is not modelled for these extra modules, so a
 detection of the visible part of a module hidden behind another row can still count as a
 false positive. The old upper bound (detections matching no fully visible module) is
 reported as ``unmatched_per_frame``.
@@ -111,21 +112,42 @@ class ProjectedTruth:
         return out
 
 
-def count_false_positives(dets, used: set[int], all_quads: list[np.ndarray], min_iou: float = 0.5) -> int:
-    """Detections not in `used` (matched to a visible module) matching no true module either."""
+def count_false_positives(dets, used: set[int], all_quads: list[np.ndarray], min_iou: float = 0.5,
+                          image_wh: tuple[int, int] | None = None, at_border: list | None = None) -> int:
+    """Detections not in `used` (matched to a visible module) matching no true module either.
+
+    With `image_wh` each detection is clipped to the image rectangle first (as the truth is);
+    `at_border`, a list, then receives one bool per false positive: does the detection reach
+    within 2 px of the image border (a cut module's sliver rather than a spurious interior box)?
+    """
     fp = 0
+    rect = None
+    if image_wh is not None:
+        w, h = image_wh
+        rect = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float32)
     for j, d in enumerate(dets):
         if j in used:
             continue
         cx, cy = d.center_px
+        poly = np.asarray(d.corners_px, np.float32)
+        if rect is not None:
+            area, clipped = cv2.intersectConvexConvex(cv2.convexHull(poly), rect)
+            if area <= 1.0 or clipped is None:
+                fp += 1
+                continue
+            poly = clipped.reshape(-1, 2)
         hit = False
+        border = bool(rect is not None and (poly.min() < 1.5 or poly[:, 0].max() > image_wh[0] - 2.5
+                                            or poly[:, 1].max() > image_wh[1] - 2.5))
         for q in all_quads:
             if abs(cx - q[:, 0].mean()) > 400 or abs(cy - q[:, 1].mean()) > 400:
                 continue
-            if quad_iou(d.corners_px, q) >= min_iou:
+            if quad_iou(poly, q) >= min_iou:
                 hit = True
                 break
         fp += not hit
+        if not hit and at_border is not None:
+            at_border.append(border)
     return fp
 
 
@@ -170,6 +192,7 @@ def evaluate_folder(folder: str | Path, detector, every: int = 1, max_frames: in
     vis = read_visible(folder)
     truth = ProjectedTruth(folder)
     found = possible = fp = unmatched = frames = 0
+    fp_border: list[bool] = []
     total_ms, cpu_ms = [], []
     for k, (frame, path) in enumerate(read_frames(folder)):
         if max_frames is not None and k >= max_frames:
@@ -188,12 +211,15 @@ def evaluate_folder(folder: str | Path, detector, every: int = 1, max_frames: in
         found += m
         possible += len(quads)
         unmatched += len(dets.modules) - len(used)
-        fp += count_false_positives(dets.modules, used, truth.quads(frame))
+        fp += count_false_positives(dets.modules, used, truth.quads(frame),
+                                    image_wh=(img.shape[1], img.shape[0]), at_border=fp_border)
         frames += 1
     nan = float("nan")
     return {"folder": str(folder), "frames": frames, "possible": possible, "detected": found,
             "success": found / possible if possible else nan,
             "fp_per_frame": fp / frames if frames else nan,
+            "fp_interior_per_frame": (fp - sum(fp_border)) / frames if frames else nan,
+            "fp_border_per_frame": sum(fp_border) / frames if frames else nan,
             "unmatched_per_frame": unmatched / frames if frames else nan,
             "total_ms_median": float(np.median(total_ms)) if total_ms else nan,
             "cpu_ms_median": float(np.median(cpu_ms)) if cpu_ms else nan}
