@@ -54,10 +54,27 @@ YOLO_NOTE = """## yolo (YOLOv8n-seg): not shipped
 
 `inspector/vision/yolo.py` decodes the standard Ultralytics YOLOv8-seg ONNX export
 (`output0` (1, 4+nc+32, A), `output1` (1, 32, S/4, S/4)) and is tested against a hand-built
-ONNX model. No trained YOLO weights are shipped: training YOLOv8n-seg from scratch (no COCO
-weights can be downloaded here) needs Ultralytics (AGPL, install with `--no-deps` after CPU
-torch, in the train extra only) and many CPU hours. To use YOLO, export a model with
-`yolo export model=best.pt format=onnx imgsz=640`, copy it to `weights/yolo.onnx` and add
+ONNX model. No trained YOLO weights are shipped. What training would take here:
+
+- Software: Ultralytics is AGPL-3.0; it would go into the `train` extra only, installed with
+  `pip install --no-deps ultralytics` after the pinned CPU `torch==2.13.0`, plus its runtime
+  needs `torchvision` (the release matching torch 2.13), `pyyaml`, `requests`, `psutil`,
+  `polars` and `ultralytics-thop` (checked: `ultralytics.nn.tasks` does not import without
+  torchvision). Labels: one polygon per module instance from `masks/` (YOLO-seg txt format),
+  a `data.yaml` with one class.
+- From scratch (no COCO weights can be downloaded): `yolo segment train model=yolov8n-seg.yaml
+  data=... imgsz=640 epochs=300 batch=16 device=cpu workers=2` -- the paper's 200 epochs started
+  from COCO weights; from scratch needs more.
+- Cost: YOLOv8n-seg is 3.4 M parameters and 12.6 GFLOPs per 640x640 forward pass (Ultralytics'
+  published figure), so a training step is ~38 GFLOP per image. Measured on this machine: dense
+  3x3 convolutions forward + backward in torch 2.13 reach ~87 GFLOP per CPU-second (2 threads,
+  throwaway probe, load ~11); at that best case 480 images x 300 epochs = 144k image-steps are
+  ~18 CPU-hours, and with YOLOv8n's thin layers, the mosaic data loader and the loss at a
+  realistic 30-40 % of that efficiency ~45-60 CPU-hours: roughly a day on the 2 idle cores, several
+  days on the shared machine. Not started (multi-hour job on a shared machine).
+
+To use YOLO, train elsewhere, export with `yolo export model=best.pt format=onnx imgsz=640`,
+copy it to `weights/yolo.onnx` and add
 
 ```toml
 [models.yolo]
