@@ -618,21 +618,20 @@ def test_thermal_preset_on_a_drawn_white_hot_scene():
     assert len(r_th.detections.modules) <= ok.sum() + 1
 
 
-def test_band_pixels_collects_every_edge_pixel_of_the_band_once():
+def test_vectorised_border_points_and_segment_sampling():
     rng = np.random.default_rng(3)
-    img = (rng.uniform(size=(120, 200)) < 0.2).astype(np.uint8) * 255
-    lines = np.stack([eg.line_through(np.array([0.0, 30.0]), np.array([199.0, 70.0])),
-                      eg.line_through(np.array([90.0, 0.0]), np.array([130.0, 119.0]))])
-    p0, p1, ok = eg.border_points_many(lines, 200, 120)
-    assert ok.all()
-    li, u, v = eg.band_pixels(lines, p0, p1, np.arange(2), img, 4.0)
-    vv, uu = np.nonzero(img)
-    for k in range(2):
-        d = np.abs(lines[k, 0] * uu + lines[k, 1] * vv + lines[k, 2])
-        want = {(a, b) for a, b, dd in zip(uu, vv, d) if dd < 4.0}
-        got = list(zip(u[li == k], v[li == k]))
-        assert len(got) == len(set(got))  # each pixel once
-        assert set(got) == want
+    lines = np.stack([eg.line_through(*rng.uniform([-100, -100], [900, 550], (2, 2))) for _ in range(100)])
+    p0, p1, ok = eg.border_points_many(lines, 800, 450)
+    for k in range(len(lines)):
+        one = eg.border_points_1(lines[k], 800, 450)
+        assert (one is not None) == bool(ok[k])
+        if one is not None:
+            assert np.allclose(sorted(map(tuple, np.round(one, 9))), sorted(map(tuple, np.round([p0[k], p1[k]], 9))))
+    idx, pts, start = eg.sample_segments(p0[ok][:5], p1[ok][:5])
+    for k in range(5):
+        n = int(np.ceil(np.linalg.norm(p1[ok][k] - p0[ok][k]))) + 1
+        want = np.linspace(p0[ok][k], p1[ok][k], n)
+        assert np.allclose(pts[start[k]:start[k + 1]], want) and (idx[start[k]:start[k + 1]] == k).all()
 
 
 def test_linkage_cut_gives_the_fcluster_partition():

@@ -155,97 +155,15 @@ def sample_segments(p0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndar
     return idx, p0[idx] + t[:, None] * seg[idx], start
 
 
-def nonzero_keys(mask: np.ndarray, column_major: bool = False) -> np.ndarray:
-    """Sorted flat keys of the nonzero pixels of a uint8 image (``cv2.findNonZero``, ~7x faster
-    than ``np.nonzero``): ``v * W + u`` (row-major) or ``u * H + v`` (column-major)."""
-    import cv2
-
-    h, w = mask.shape
-    src = cv2.transpose(mask) if column_major else mask
-    pts = cv2.findNonZero(np.ascontiguousarray(src, np.uint8))
-    if pts is None:
-        return np.zeros(0, np.int64)
-    pts = pts.reshape(-1, 2).astype(np.int64)  # (x, y) of src, row-major order
-    return pts[:, 1] * (h if column_major else w) + pts[:, 0]
-
-
-def band_pixels(lines: np.ndarray, p0: np.ndarray, p1: np.ndarray, ids: np.ndarray, edge_map: np.ndarray,
-                band_px: float, sorted_keys: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Edge pixels within ``band_px`` of each line ``ids[k]``, between the ends p0[k], p1[k].
-
-    Each line is scanned along its dominant image axis (columns for lines nearer horizontal,
-    rows otherwise), one pixel per step; in each step the edge pixels across the line within
-    ``band_px / |cos|`` are looked up by binary search in the sorted edge-pixel keys (column-
-    or row-major), so every pixel is found once and the cost grows with the line length and
-    the number of hits. Only pixels whose projection on the line lies between the two end
-    points (+- 0.5 px) are kept.
-
-    Parameters
-    ----------
-    sorted_keys : optional cache dict for the sorted keys of this ``edge_map`` (reuse it
-        across calls on the same map)
-
-    Returns
-    -------
-    line index (K,), u (K,), v (K,) of the edge pixels [px]
-    """
-    h, w = edge_map.shape
-    cache = {} if sorted_keys is None else sorted_keys
-    out_l, out_u, out_v = [], [], []
-    a_all, b_all = lines[ids, 0], lines[ids, 1]
-    horiz = np.abs(b_all) >= np.abs(a_all)
-    for is_h in (True, False):
-        sel = np.flatnonzero(horiz == is_h)
-        if len(sel) == 0:
-            continue
-        dim_s, dim_o = (w, h) if is_h else (h, w)
-        if is_h not in cache:  # keys s * dim_o + o of the edge pixels, sorted
-            cache[is_h] = nonzero_keys(edge_map, column_major=is_h)
-        keys = cache[is_h]
-        li = ids[sel]
-        a, b, c = lines[li, 0], lines[li, 1], lines[li, 2]
-        ca, cb = (a, b) if is_h else (b, a)  # coefficient of the scan coordinate s, of the other o
-        s0, s1 = (p0[sel, 0], p1[sel, 0]) if is_h else (p0[sel, 1], p1[sel, 1])
-        lo = np.clip(np.ceil(np.minimum(s0, s1) - 1e-9), 0, dim_s - 1).astype(np.int64)
-        hi = np.clip(np.floor(np.maximum(s0, s1) + 1e-9), 0, dim_s - 1).astype(np.int64)
-        cnt = np.maximum(hi - lo + 1, 0)
-        start = np.concatenate([[0], np.cumsum(cnt)])
-        k = np.repeat(np.arange(len(li)), cnt)
-        s = lo[k] + (np.arange(start[-1]) - start[k])
-        o_c = -(ca[k] * s + c[k]) / cb[k]
-        reach = band_px / np.abs(cb[k])  # |a u + b v + c| = |cb| |o - o_c|
-        o_lo = np.clip(np.ceil(o_c - reach), 0, dim_o - 1).astype(np.int64)
-        o_hi = np.clip(np.floor(o_c + reach), -1, dim_o - 1).astype(np.int64)
-        i0 = np.searchsorted(keys, s * dim_o + o_lo, "left")
-        i1 = np.searchsorted(keys, s * dim_o + o_hi, "right")
-        n_hit = np.maximum(i1 - i0, 0)
-        h_start = np.concatenate([[0], np.cumsum(n_hit)])
-        r = np.repeat(np.arange(len(s)), n_hit)
-        hit = keys[i0[r] + (np.arange(h_start[-1]) - h_start[r])]
-        kk = k[r]
-        s_h, o_h = hit // dim_o, hit % dim_o
-        u, v = (s_h, o_h) if is_h else (o_h, s_h)
-        d = np.abs(a[kk] * u + b[kk] * v + c[kk])
-        t = b[kk] * u - a[kk] * v  # along the line (direction (b, -a)): the ends' rectangle
-        ta, tb = b * p0[sel, 0] - a * p0[sel, 1], b * p1[sel, 0] - a * p1[sel, 1]
-        near = (d < band_px) & (t >= np.minimum(ta, tb)[kk] - 0.5) & (t <= np.maximum(ta, tb)[kk] + 0.5)
-        out_l.append(li[kk[near]])
-        out_u.append(u[near])
-        out_v.append(v[near])
-    if not out_l:
-        return np.zeros(0, int), np.zeros(0, int), np.zeros(0, int)
-    return np.concatenate(out_l), np.concatenate(out_u), np.concatenate(out_v)
-
-
 def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
                         extents: np.ndarray | None = None, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_lines` on an edge image: the pixels are gathered by walking along each line.
 
-    The edge pixels within ``band_px`` of the line (over its image crossing, or over its
-    segment extended by band_px) are collected with :func:`band_pixels` and the line is
-    refitted (TLS) to them. Cost grows with the line length, not with the number of edge
-    pixels. All lines are processed together (one gather per iteration, per-line moments by
-    bincount); a line with fewer than 5 pixels keeps its last fit and is not refitted again.
+    At every 1 px step along the line (its image crossing, or its segment extended by band_px)
+    the edge pixels at perpendicular offsets -band..band are collected; the line is refitted
+    (TLS) to them. Cost grows with the line length, not with the number of edge pixels. All
+    lines are processed together (one gather per iteration, per-line moments by bincount);
+    a line with fewer than 5 pixels keeps its last fit and is not refitted again.
     """
     l = normalize_lines(lines).copy()
     h, w = edge_map.shape
@@ -253,9 +171,9 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
     count = np.zeros(n, int)
     if n == 0:
         return l, count
+    offs = np.arange(-np.ceil(band_px), np.ceil(band_px) + 1)
     active = np.ones(n, bool)
     ext = None if extents is None else np.asarray(extents, float).reshape(-1, 2, 2)
-    keys: dict = {}
     for _ in range(iterations):
         if ext is not None:
             p0, p1 = ext[:, 0].copy(), ext[:, 1].copy()
@@ -272,8 +190,19 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
         ids = np.flatnonzero(active)
         if len(ids) == 0:
             break
-        li, x, y = band_pixels(l, p0, p1, ids, edge_map, band_px, keys)
-        x, y = x.astype(float), y.astype(float)
+        sidx, base, _ = sample_segments(p0[ids], p1[ids])
+        li = ids[sidx]
+        u = np.rint(base[:, 0:1] + offs[None, :] * l[li, 0:1]).astype(np.int64).ravel()  # (S, K) lattice
+        v = np.rint(base[:, 1:2] + offs[None, :] * l[li, 1:2]).astype(np.int64).ravel()
+        li = np.repeat(li, len(offs))
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, li = u[inside], v[inside], li[inside]
+        hit = edge_map[v, u] > 0
+        key = np.unique((li[hit] * h + v[hit]) * w + u[hit])  # each edge pixel once per line
+        li, pix = key // (w * h), key % (w * h)
+        x, y = (pix % w).astype(float), (pix // w).astype(float)
+        keep = np.abs(x * l[li, 0] + y * l[li, 1] + l[li, 2]) < band_px
+        li, x, y = li[keep], x[keep], y[keep]
         cnt = np.bincount(li, minlength=n).astype(float)
         fit = active & (cnt >= 5)
         active &= fit
