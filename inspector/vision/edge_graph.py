@@ -174,6 +174,11 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
     offs = np.arange(-np.ceil(band_px), np.ceil(band_px) + 1)
     active = np.ones(n, bool)
     ext = None if extents is None else np.asarray(extents, float).reshape(-1, 2, 2)
+    pad = 2 * int(np.ceil(band_px)) + 2
+    padded = np.zeros((h + 2 * pad, w + 2 * pad), bool)
+    padded[pad:pad + h, pad:pad + w] = edge_map > 0
+    padded = padded.ravel()
+    wp = w + 2 * pad
     for _ in range(iterations):
         if ext is not None:
             p0, p1 = ext[:, 0].copy(), ext[:, 1].copy()
@@ -192,17 +197,21 @@ def refine_lines_raster(lines: np.ndarray, edge_map: np.ndarray, band_px: float,
             break
         sidx, base, _ = sample_segments(p0[ids], p1[ids])
         li = ids[sidx]
-        u = np.rint(base[:, 0:1] + offs[None, :] * l[li, 0:1]).astype(np.int64).ravel()  # (S, K) lattice
-        v = np.rint(base[:, 1:2] + offs[None, :] * l[li, 1:2]).astype(np.int64).ravel()
-        li = np.repeat(li, len(offs))
-        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        u, v, li = u[inside], v[inside], li[inside]
-        hit = edge_map[v, u] > 0
-        key = np.unique((li[hit] * h + v[hit]) * w + u[hit])  # each edge pixel once per line
+        # lattice points (S, K) looked up in the zero-padded map: no inside test on S x K points
+        # (base points are clipped into the padding, where every lookup is a miss)
+        bx = np.clip(base[:, 0:1], -pad / 2, w - 1 + pad / 2)
+        by = np.clip(base[:, 1:2], -pad / 2, h - 1 + pad / 2)
+        u = np.rint(bx + offs[None, :] * l[li, 0:1]).astype(np.int64) + pad
+        v = np.rint(by + offs[None, :] * l[li, 1:2]).astype(np.int64) + pad
+        flat = (v * wp + u).ravel()
+        hidx = np.flatnonzero(padded[flat])
+        fh = flat[hidx]
+        uh, vh = fh % wp - pad, fh // wp - pad
+        lh = li[hidx // len(offs)]
+        near = np.abs(uh * l[lh, 0] + vh * l[lh, 1] + l[lh, 2]) < band_px
+        key = np.unique((lh[near] * h + vh[near]) * w + uh[near])  # each edge pixel once per line
         li, pix = key // (w * h), key % (w * h)
         x, y = (pix % w).astype(float), (pix // w).astype(float)
-        keep = np.abs(x * l[li, 0] + y * l[li, 1] + l[li, 2]) < band_px
-        li, x, y = li[keep], x[keep], y[keep]
         cnt = np.bincount(li, minlength=n).astype(float)
         fit = active & (cnt >= 5)
         active &= fit
