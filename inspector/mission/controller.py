@@ -42,7 +42,7 @@ from inspector.geo import enu_to_ned
 from inspector.mission.guidance import (GuidanceParams, OffsetEstimator, RateLimiter, RowFollower, RowTrack,
                                         make_setpoint)
 from inspector.mission.inspection import (AnchorConfirmation, FlightStats, FramePipeline, FrameResult,
-                                          RowGeometryMetrics, TelemetryHistory)
+                                          RowGeometryMetrics, TelemetryHistory, camera_position_from_telemetry)
 from inspector.mission.planner import Plan, RowPlan
 from inspector.mission.safety import Action, SafetyMonitor, SafetyParams, VehicleSnapshot, Watchdog
 
@@ -67,6 +67,9 @@ class ControllerParams:
     offset_relock_n : this many consecutive rejected vision offsets re-lock the offset [-]
     max_offset_m : a vision offset (model - GNSS camera position) larger than this is implausible
         (model error + GNSS error budget; a neighbouring row is a row pitch away) and ignored [m]
+    gnss_jump_m : GNSS position moved this far against its integrated velocity is reported as a
+        jump; the vision-offset gate always allows for the unabsorbed part [m]
+    gnss_jump_tau_s : time constant absorbing jumps and dead-reckoning drift [s]
     offboard_loss_hold : before take-off set COM_OBL_RC_ACT = 5, so that PX4 holds (instead of
         descending in POSCTL without RC) when the offboard setpoints stop (link loss, app stall)
     offboard_reentries : times the controller re-enters offboard after the autopilot switched to
@@ -88,6 +91,8 @@ class ControllerParams:
     offset_relock_n: int = 6
     max_offset_m: float = 6.0
     offboard_loss_hold: bool = True
+    gnss_jump_m: float = 1.5
+    gnss_jump_tau_s: float = 60.0
     offboard_reentries: int = 3
     mode_change_s: float = 1.0
 
@@ -202,6 +207,11 @@ class MissionController:
         self._stall_until = 0.0
         self._implausible = 0
         self._fixed_mount = False  # the vehicle has no gimbal: camera angles from the plan and the heading
+        self.gnss_jump_m = np.zeros(3)  # GNSS position jump not yet absorbed (ENU) [m]
+        self._jump_prev = None
+        self._dr = None
+        self._d_base = None
+        self._jump_flag = False
         pipeline.max_offset_m = params.max_offset_m
         pipeline.tel_history = self.tel_hist
 
@@ -270,7 +280,37 @@ class MissionController:
                                                         s.gimbal_roll_deg, s.gimbal_pitch_deg,
                                                         s.gimbal_yaw_deg % 360.0 if math.isfinite(s.gimbal_yaw_deg) else s.gimbal_yaw_deg))
                 self._metrics_sample(s)
+                self._gnss_jump_check(s)
             await asyncio.sleep(0.02)
+
+    def _gnss_jump_check(self, s: TelemetrySample) -> None:
+        """GNSS position against the integrated GNSS velocity: D = position - dead reckoning is
+        constant up to a slow drift; a GNSS jump (even one the estimator blends in over seconds)
+        moves it. The accumulated jump J = D - (D low-passed over `gnss_jump_tau_s`) lets the
+        plausibility gate of the vision offset (model vs GNSS) allow for it."""
+        p = camera_position_from_telemetry(self.plant, s)
+        v = np.array([s.ve_m_s, s.vn_m_s, -s.vd_m_s], float)
+        prev, self._jump_prev = self._jump_prev, (s.t_s, v)
+        if p is None or not np.isfinite(v).all():
+            return
+        if prev is None or self._dr is None:
+            self._dr, self._d_base = np.zeros(3), p.copy()
+            return
+        dt = s.t_s - prev[0]
+        if not 0.0 < dt < 1.0:
+            return
+        self._dr = self._dr + 0.5 * (v + prev[1]) * dt
+        d = p - self._dr
+        a = min(1.0, dt / self.p.gnss_jump_tau_s)
+        self._d_base = self._d_base + a * (d - self._d_base)
+        jump = d - self._d_base
+        big = float(np.linalg.norm(jump)) > self.p.gnss_jump_m
+        if big and not self._jump_flag:
+            self.event(f"GNSS position moved {np.round(jump, 2).tolist()} m against its velocity (a jump): the "
+                       f"vision-offset gate allows for it", logging.WARNING)
+        self._jump_flag = big
+        self.gnss_jump_m = jump
+        self.pipeline.gnss_jump_m = jump.copy()
 
     def _metrics_sample(self, s: TelemetrySample) -> None:
         if not self.sh.inspecting or self._row_metrics is None:
@@ -344,7 +384,7 @@ class MissionController:
             plausible = False
             if est.status == "pnp" and est.pose is not None and r.cam_vehicle_m is not None:
                 meas = est.pose.position_m - r.cam_vehicle_m
-                plausible = bool(np.linalg.norm(meas) <= self.p.max_offset_m)
+                plausible = bool(np.linalg.norm(meas + self.gnss_jump_m) <= self.p.max_offset_m)
                 if not plausible:
                     self._implausible += 1
                     if self._implausible in (1, 10, 100):

@@ -227,6 +227,7 @@ class FramePipeline:
         self.n_frames = 0
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
+        self.gnss_jump_m = np.zeros(3)  # GNSS position jumps the controller detected (ENU) [m]
         self.anchor_params = mission_anchor_params(getattr(detector, "name", ""))
         self.reanchor_rejected_n = 4  # this many rejected PnP poses in a row drop the tracks [-]
         self._n_rejected = 0
@@ -352,7 +353,8 @@ class FramePipeline:
             bench_end = bool(a.anchors.bench_end)
             pose = est.pose
             plausible = pose is not None and (cam_vehicle is None or
-                                              float(np.linalg.norm(pose.position_m - cam_vehicle)) <= self.max_offset_m)
+                                              float(np.linalg.norm(pose.position_m - cam_vehicle + self.gnss_jump_m))
+                                              <= self.max_offset_m)
             if save_patches and self.patch_store is not None and plausible and est.status in ("pnp", "predicted"):
                 for x in a.detections:
                     if not x.module_id or x.module_id not in self.inspect_ids:
