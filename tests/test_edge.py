@@ -645,3 +645,25 @@ def test_linkage_cut_gives_the_fcluster_partition():
         t = float(rng.uniform(0.0, 10.0))
         a, b = fcluster(z, t=t, criterion="distance"), eg._cut_linkage(z, len(x), t)
         assert len(set(zip(a, b))) == len(set(a)) == len(set(b))
+
+
+def test_clutter_filter_drops_texture_speckles_and_keeps_edges_and_sparse_maps():
+    from inspector.vision.edge import drop_small_components
+
+    rng = np.random.default_rng(6)
+    edge_line = np.zeros((200, 300), np.uint8)
+    cv2.line(edge_line, (150, 10), (160, 190), 255, 1)  # a column edge, 180 px
+    speckle = np.zeros_like(edge_line)
+    for _ in range(400):  # gravel: 2-4 px squiggles
+        x, y = int(rng.integers(0, 296)), int(rng.integers(0, 196))
+        speckle[y:y + int(rng.integers(1, 3)), x:x + int(rng.integers(2, 4))] = 255
+    speckle[:, 140:170] = 0
+    cluttered = cv2.bitwise_or(edge_line, speckle)
+    out = drop_small_components(cluttered, 10.0, 0.3)
+    assert (out[edge_line > 0] > 0).all()  # the edge stays
+    assert (out > 0).sum() == (edge_line > 0).sum()  # every speckle is gone
+    # a sparse map (few small fragments, e.g. far column edges) is left as it is
+    sparse = edge_line.copy()
+    sparse[50:52, 20:23] = 255
+    assert np.array_equal(drop_small_components(sparse, 10.0, 0.3), sparse)
+    assert (drop_small_components(sparse, 10.0, 0.0)[50:52, 20:23] == 0).all()
