@@ -70,6 +70,8 @@ class ControllerParams:
     gnss_jump_m : GNSS position moved this far against its integrated velocity is reported as a
         jump; the vision-offset gate always allows for the unabsorbed part [m]
     gnss_jump_tau_s : time constant absorbing jumps and dead-reckoning drift [s]
+    settle_tol_m, settle_s : after the anchor confirmation the vehicle settles on the view point
+        corrected by the vision offset within settle_tol_m (at most settle_s) before the row [m, s]
     offboard_loss_hold : before take-off set COM_OBL_RC_ACT = 5, so that PX4 holds (instead of
         descending in POSCTL without RC) when the offboard setpoints stop (link loss, app stall)
     offboard_reentries : times the controller re-enters offboard after the autopilot switched to
@@ -91,6 +93,8 @@ class ControllerParams:
     offset_relock_n: int = 6
     max_offset_m: float = 6.0
     offboard_loss_hold: bool = True
+    settle_tol_m: float = 0.25
+    settle_s: float = 8.0
     gnss_jump_m: float = 1.5
     gnss_jump_tau_s: float = 60.0
     offboard_reentries: int = 3
@@ -710,7 +714,18 @@ class MissionController:
         sh.results = None
         self.event(f"anchor confirmed: bench end of row {rp.row} in {conf.count} frames, vision offset "
                    f"{np.round(self.offset_now(), 2).tolist()} m")
-        # 3. vision-closed-loop row inspection
+        # 3. settle on the anchor view point corrected by the vision offset (the offset low-pass has
+        #    only just started: without this the first metres of the row are flown at the GNSS standoff)
+        self.set_phase(f"anchor row {rp.row} settle")
+        t_set = time.monotonic()
+        while self._vehicle_dist_to(anchor) > self.p.settle_tol_m and time.monotonic() - t_set < self.p.settle_s:
+            if sh.abort is not None:
+                return False
+            sh.target_model_m = anchor
+            await asyncio.sleep(0.1)
+        self.event(f"settled at the anchor view point in {time.monotonic() - t_set:.1f} s, vision offset "
+                   f"{np.round(self.offset_now(), 2).tolist()} m")
+        # 4. vision-closed-loop row inspection
         self.set_phase("inspect")
         speed_cap = self.cfg.planner.max_move_per_frame_m * max(self.sh.proc_fps, 0.5)
         speed = min(rp.speed_m_s, speed_cap)
