@@ -224,8 +224,8 @@ def _frames_with_truth(folder):
 @pytest.mark.skipif(_shipped("unet") is None, reason="no shipped U-Net weights in weights/manifest.toml")
 def test_shipped_unet_detects_rendered_modules(rendered_flight):
     # regression floors per replica, below the measured rates (weights/MODEL_CARD.md): PPA2 at
-    # 23 m (small far-row modules, merged neighbours, saturated sun reflection) is ~82 % on 40
-    # frames and ~74 % on these two, short of the 99 % target
+    # 23 m (small far-row modules, merged neighbours, saturated sun reflection) is ~84 % on 40
+    # frames of two replicas, short of the 99 % target; two frames vary more
     floor = {"ppa1": 0.95, "ppb": 0.95, "ppa2": 0.65}
     det = UNetDetector(threads=1)
     for folder in rendered_flight:  # each replica on its own
