@@ -285,3 +285,35 @@ def test_projected_truth_and_false_positive_count(rendered_flight):
     k, used = match_visible(dets, vis)
     assert k == len(vis)
     assert count_false_positives(dets, used, quads) == 1
+
+
+def test_folded_threshold_gives_the_same_mask_at_0_8(tmp_path):
+    """calibrate.fold_threshold: p' > 0.8 exactly where the raw p > the calibrated threshold."""
+    import shutil
+
+    from inspector.train.calibrate import fold_threshold
+
+    raw = brightness_net(tmp_path / "raw.onnx", gain=40.0)
+    folded = tmp_path / "folded.onnx"
+    shutil.copy(raw, folded)
+    b = fold_threshold(folded, 0.93, 0.8)
+    assert b == pytest.approx(np.log(4.0) - np.log(0.93 / 0.07))
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (270, 480, 3), dtype=np.uint8)
+    p_raw = UNetDetector(weights=raw, threads=1).probability(img)
+    p_fold = UNetDetector(weights=folded, threads=1).probability(img)
+    assert 0.05 < (p_raw > 0.93).mean() < 0.95  # the test image straddles the threshold
+    near = np.abs(p_raw - 0.93) < 1e-4  # float32 rounding right at the threshold
+    assert np.array_equal((p_fold > 0.8)[~near], (p_raw > 0.93)[~near])
+    with pytest.raises(ValueError, match="Sigmoid"):
+        fold_threshold(_no_sigmoid(tmp_path), 0.9)
+
+
+def _no_sigmoid(tmp_path):
+    nodes = [helper.make_node("Identity", ["image"], ["mask"])]
+    graph = helper.make_graph(nodes, "id", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, 4, 4])],
+                              [helper.make_tensor_value_info("mask", TensorProto.FLOAT, [1, 3, 4, 4])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(tmp_path / "id.onnx"))
+    return tmp_path / "id.onnx"
