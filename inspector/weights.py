@@ -239,3 +239,25 @@ def _dump_toml(data: dict[str, Any], prefix: str = "") -> str:
     for k, v in tables.items():
         lines.append(_dump_toml(v, f"{prefix}.{k}" if prefix else k))
     return "\n".join(lines)
+
+
+def open_model(model: str, weights: str | Path | None, sha256: str | None, manifest: str | Path | None,
+               threads: int) -> tuple["WeightsEntry | None", Path, Any, Any]:
+    """Resolve, verify and open one ONNX model: the manifest entry `model` when `weights` is None,
+    else the explicit file (checked against `sha256` when given).
+
+    Returns (manifest entry or None, path, onnxruntime session, its first input). Every failure is
+    a WeightsError naming the file, including a first input that is not 4-D (N, C, H, W).
+    """
+    entry = None
+    if weights is None:
+        entry = load_manifest(manifest).entry(model)
+        path = entry.verify()
+    else:
+        path = verify_file(weights, sha256, what=f"{model} weights")
+    path = Path(path)
+    session = onnx_session(path, threads)
+    inp = session.get_inputs()[0]
+    if len(inp.shape) != 4:
+        raise WeightsError(f"{path}: input {inp.name} has shape {inp.shape}, expected (1, 3, H, W)")
+    return entry, path, session, inp

@@ -32,7 +32,7 @@ from inspector.types import Detections, ModuleDetection
 from inspector.vision.detector import StageClock, check_image
 from inspector.vision.postprocess import (boxes_from_mask, detection_from_box, map_box,
                                           mask_to_image_affine)
-from inspector.weights import WeightsEntry, load_manifest, onnx_session, verify_file
+from inspector.weights import WeightsEntry, open_model
 
 
 class _SegNet:
@@ -41,21 +41,13 @@ class _SegNet:
     def __init__(self, weights: str | Path | None, model: str, manifest: str | Path | None,
                  threads: int, input_size: tuple[int, int] | None,
                  content_size: tuple[int, int] | None, sha256: str | None) -> None:
-        self.entry: WeightsEntry | None = None
-        if weights is None:
-            self.entry = load_manifest(manifest).entry(model)
-            path = self.entry.verify()
+        self.entry: WeightsEntry | None
+        self.entry, self.path, self.session, inp = open_model(model, weights, sha256, manifest, threads)
+        if self.entry is not None:
             input_size = input_size or (self.entry.input_width, self.entry.input_height)
             content_size = content_size or (self.entry.content_width, self.entry.content_height)
-        else:
-            path = verify_file(weights, sha256, what=f"{model} weights")
-        self.path = Path(path)
-        self.session = onnx_session(self.path, threads)
-        inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         shape = inp.shape
-        if len(shape) != 4:
-            raise WeightsError(f"{self.path}: input {inp.name} has shape {shape}, expected (1, 3, H, W)")
         if input_size is None:
             h, w = shape[2], shape[3]
             if not (isinstance(h, int) and isinstance(w, int)):

@@ -29,7 +29,7 @@ from inspector.errors import WeightsError
 from inspector.types import Detections
 from inspector.vision.detector import StageClock, check_image
 from inspector.vision.postprocess import box_from_contour_hull, detection_from_box, OrientedBox
-from inspector.weights import load_manifest, onnx_session, verify_file
+from inspector.weights import open_model
 
 
 def letterbox_params(image_hw: tuple[int, int], size: int) -> tuple[float, int, int, int, int]:
@@ -69,20 +69,12 @@ class YoloDetector:
                  input_size: int | None = None, sha256: str | None = None,
                  keep_contours: bool = False) -> None:
         pp: dict = {}
-        if weights is None:
-            entry = load_manifest(manifest).entry(model)
-            path = entry.verify()
+        entry, self.path, self.session, inp = open_model(model, weights, sha256, manifest, threads)
+        if entry is not None:
             pp = dict(entry.postprocess)
             input_size = input_size or entry.input_width
-        else:
-            path = verify_file(weights, sha256, what=f"{model} weights")
-        self.path = Path(path)
-        self.session = onnx_session(self.path, threads)
-        inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         shape = inp.shape
-        if len(shape) != 4:
-            raise WeightsError(f"{self.path}: input {inp.name} has shape {shape}, expected (1, 3, S, S)")
         if isinstance(shape[2], int) and isinstance(shape[3], int):
             if shape[2] != shape[3]:
                 raise WeightsError(f"{self.path}: input {shape} is not square")
