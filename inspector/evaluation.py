@@ -156,6 +156,25 @@ class GapScore:
         return self.detected / self.possible if self.possible else float("nan")
 
 
+
+def match_points(d: np.ndarray, t: np.ndarray, tol_px: float) -> tuple[set[int], set[int]]:
+    """One-to-one nearest-first matching of detected points d (N, 2) to true points t (M, 2)
+    within tol_px; returns (matched indices of d, matched indices of t)."""
+    used_d: set[int] = set()
+    used_t: set[int] = set()
+    if not len(d) or not len(t):
+        return used_d, used_t
+    dist = np.linalg.norm(d[:, None, :] - t[None, :, :], axis=2)
+    for flat in np.argsort(dist, axis=None):
+        i, j = divmod(int(flat), len(t))
+        if dist[i, j] > tol_px:
+            break
+        if i in used_d or j in used_t:
+            continue
+        used_d.add(i)
+        used_t.add(j)
+    return used_d, used_t
+
 def score_gaps(frames: Iterable[int], det_gaps: Mapping[int, np.ndarray], truth_gaps: Mapping[int, np.ndarray],
                tol_px: float = 25.0) -> GapScore:
     """Bench-gap detection: a detected gap point within `tol_px` of a true one (one-to-one)."""
@@ -165,21 +184,9 @@ def score_gaps(frames: Iterable[int], det_gaps: Mapping[int, np.ndarray], truth_
         d = np.asarray(det_gaps.get(f, np.zeros((0, 2))), float).reshape(-1, 2)
         t = np.asarray(truth_gaps.get(f, np.zeros((0, 2))), float).reshape(-1, 2)
         possible += len(t)
-        if len(d) and len(t):
-            dist = np.linalg.norm(d[:, None, :] - t[None, :, :], axis=2)
-            used_d, used_t = set(), set()
-            for flat in np.argsort(dist, axis=None):
-                i, j = divmod(int(flat), len(t))
-                if dist[i, j] > tol_px:
-                    break
-                if i in used_d or j in used_t:
-                    continue
-                used_d.add(i)
-                used_t.add(j)
-            detected += len(used_t)
-            fp += len(d) - len(used_d)
-        else:
-            fp += len(d)
+        used_d, used_t = match_points(d, t, tol_px)
+        detected += len(used_t)
+        fp += len(d) - len(used_d)
     return GapScore(n_frames, possible, detected, fp)
 
 

@@ -55,19 +55,9 @@ def _truth_gaps(flight: Path) -> dict[int, list[tuple[int, float, float]]]:
 
 def _match_points(d: np.ndarray, t: np.ndarray, tol_px: float) -> set[int]:
     """Indices of t matched one-to-one (nearest first) by points of d within tol_px."""
-    if not len(d) or not len(t):
-        return set()
-    dist = np.linalg.norm(d[:, None, :] - t[None, :, :], axis=2)
-    used_d, used_t = set(), set()
-    for flat in np.argsort(dist, axis=None):
-        i, j = divmod(int(flat), len(t))
-        if dist[i, j] > tol_px:
-            break
-        if i in used_d or j in used_t:
-            continue
-        used_d.add(i)
-        used_t.add(j)
-    return used_t
+    from inspector.evaluation import match_points
+
+    return match_points(d, t, tol_px)[1]
 
 
 def acceptance(run: str | Path, flight: str | Path, gap_tol_px: float = 25.0) -> dict:
