@@ -122,3 +122,23 @@ def test_pose_assignment_exposes_shifted_ids(world):
     assoc.shift_ids(2)
     assert all(assoc.track_k[t] != truth_ok[t] for t in common)
     assert all(assoc.track_k[t][1] - truth_ok[t][1] == 2 for t in common)
+
+
+def test_seed_only_associator_ignores_a_bench_end_in_view(world):
+    """After a mid-row track loss the pipeline's fresh associator (init="none") must wait for the
+    dead-reckoned seed even where a bench end is in view: a detected end a few metres into the row
+    can be a column short (the end module missed on both lines), the seed is good to a fraction of
+    a column."""
+    plant, cam = world
+    pose = scenes.flight_poses(plant, 1, -8.0, 0.33, 1, standoff_m=16)[0]
+    tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+    dets = scenes.detections_from_truth(tf, np.random.default_rng(0), noise_px=1.0, cam=cam)
+    img = scenes.render(plant, cam, pose)
+    end_only = Associator(plant, cam, 1, AssociationParams(direction=1, init="end"))
+    assert end_only.update(0, 0.0, dets, img, None).status == "initialised"  # the same frame starts "end"
+    seed_only = Associator(plant, cam, 1, AssociationParams(direction=1, init="none"))
+    a = seed_only.update(0, 0.0, dets, img, None)
+    assert a.status == "uninitialised" and not seed_only.initialised
+    assert seed_association_from_pose(seed_only, a, _shifted(pose, 0.2 * plant.row_axis(1))) >= 4
+    ok, bad = _score(plant, tf, seed_only.update(1, 1 / 3.0, dets, img, None))
+    assert ok >= 4 and bad == 0, (ok, bad)

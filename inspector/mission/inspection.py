@@ -260,10 +260,13 @@ class FramePipeline:
         self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
 
     def _drop_tracks(self) -> None:
-        """A fresh associator after the anchor: it re-initialises at a bench end by itself, anywhere
-        else from the dead-reckoned pose (`seed_association_from_pose`). Not at gaps: on rendered
-        PPA1 frames the associator's gap initialisation gave one line ids two columns off."""
-        self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="end"))
+        """A fresh associator after the anchor, seeded only from the dead-reckoned pose
+        (`seed_association_from_pose`, in `process`). It must not initialise itself: at gaps the
+        associator's gap initialisation gave one line ids two columns off on rendered PPA1 frames,
+        and a bench end a few metres into the row (the end column cut by a missed detection on both
+        lines) gave every id one column off in a fault flight, while the dead-reckoned pose is good
+        to a fraction of a column after a few seconds without frames."""
+        self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="none"))
         self._n_rejected = 0
 
     def _new_associator(self, params: AssociationParams) -> Associator:

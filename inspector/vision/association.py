@@ -46,7 +46,9 @@ from inspector.vision.tracking import ModuleTracker, TrackerParams
 class AssociationParams:
     """direction : +1 when the flight goes towards increasing columns of the row, -1 backwards;
     col_dir_px : image direction of increasing columns when no predicted pose is given [-];
-    init : "end", "gap" or "any": which anchors may initialise the association;
+    init : "end", "gap" or "any": which anchors may initialise the association; "none": the
+        associator never initialises itself and waits to be seeded (`seed_association_from_pose`
+        after a mid-row track loss, where a dead-reckoned pose is known to a fraction of a column);
     kind : "auto" (corners when every detection has logical_rc, i.e. the edge method),
         "center" or "corner";
     max_shift : largest correction (columns) accepted at a gap re-check [-];
@@ -220,8 +222,8 @@ class Associator:
                  tracker_params: TrackerParams = TrackerParams()) -> None:
         if params.direction not in (1, -1):
             raise ValueError(f"direction = {params.direction} must be +1 or -1")
-        if params.init not in ("end", "gap", "any"):
-            raise ValueError(f"init = {params.init!r} must be 'end', 'gap' or 'any'")
+        if params.init not in ("end", "gap", "any", "none"):
+            raise ValueError(f"init = {params.init!r} must be 'end', 'gap', 'any' or 'none'")
         if params.kind not in ("auto", "center", "corner"):
             raise ValueError(f"kind = {params.kind!r} must be 'auto', 'center' or 'corner'")
         self.plant, self.cam, self.row, self.p = plant, cam, row, params
