@@ -19,8 +19,12 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/inspector sim missions/ppa1.toml
 
+# Two workers (CI has 2 cores): the real-time flights wait on the simulators most of the time.
+# The PX4 SITL tests share one worker (instance numbers), the embedded mission flights another
+# (xdist groups set in tests/conftest.py); everything else fills in around them.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: $(STAMP)
 	$(PY) -m bench.run --out bench/results.json

@@ -157,3 +157,19 @@ def wait_until(pred, timeout_s: float, interval_s: float = 0.05) -> bool:
             return True
         time.sleep(interval_s)
     return pred()
+
+
+# Files whose tests fly a whole mission on the embedded simulator in real time (app + simulator
+# process + renderer): they share one xdist worker so two of them never compete for the 2 cores.
+_MISSION_FLIGHT_FILES = ("test_mission_sim.py", "test_mission_faults.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """xdist groups (`make test` runs `-n 2 --dist loadgroup`): every PX4 SITL test on one worker
+    (instance numbers are picked by probing ports, which two workers could race), every embedded
+    mission flight on one worker; all other tests are spread over both."""
+    for item in items:
+        if item.get_closest_marker("px4") is not None:
+            item.add_marker(pytest.mark.xdist_group("px4"))
+        elif item.path.name in _MISSION_FLIGHT_FILES:
+            item.add_marker(pytest.mark.xdist_group("mission"))
