@@ -573,7 +573,8 @@ class SimSection:
     wind_from_deg: float = opt(270.0, "wind direction, from north clockwise [deg]", min=0.0, lt=360.0)
     gust_m_s: float = opt(0.0, "gust amplitude [m/s]", min=0.0, max=30.0)
     gnss_noise_m: float = opt(0.3, "GNSS white position noise (1 sigma) [m]", min=0.0, max=20.0)
-    gnss_bias_m: float = opt(1.5, "initial GNSS horizontal bias [m]", min=0.0, max=50.0)
+    gnss_bias_m: float = opt(1.5, "initial GNSS bias, 1 sigma per horizontal axis (vertical 1.5x), "
+                                    "then a 300 s Gauss-Markov walk [m]", min=0.0, max=50.0)
     gnss_bias_walk_m_s: float = opt(0.02, "GNSS bias random walk [m/sqrt(s)]", min=0.0, max=5.0)
     baro_drift_m_s: float = opt(0.005, "barometer drift rate [m/s]", min=0.0, max=1.0)
     battery_s: float = opt(1800.0, "flight time from full battery to empty [s]", gt=0.0)

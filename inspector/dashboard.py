@@ -100,14 +100,10 @@ async def run_dashboard(box: SnapshotBox, stop: asyncio.Event, headless: bool, r
                         log_every_s: float = 5.0) -> None:
     """Render the latest snapshot at `rate_hz` until `stop` is set."""
     period = 1.0 / rate_hz
-    if headless:
-        last_events = 0
+    if headless:  # the controller logs every event itself: here only a periodic status line
         t = 0.0
         while not stop.is_set():
             s = box.value
-            for e in s.events[last_events:] if len(s.events) >= last_events else s.events:
-                log.info(e)
-            last_events = len(s.events)
             if t >= log_every_s:
                 log.info("%s | row %s | %d/%d modules | offset %s | %.1f Hz setpoints", s.state, s.row,
                          s.modules_done, s.modules_total,

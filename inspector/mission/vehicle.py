@@ -17,6 +17,7 @@ controller can read the newest state without awaiting and can tell how old every
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from contextlib import asynccontextmanager
@@ -36,6 +37,27 @@ try:  # the import is the only place mavsdk enters the application
     from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 except ImportError as _e:  # pragma: no cover - mavsdk is a hard dependency
     raise VehicleError(f"mavsdk (>= 4.1, < 5) is required for flying: {_e}") from None
+
+
+_MAVSDK_LOG = logging.getLogger("mavsdk")
+
+
+def _mavsdk_log_to_python(level, message: str, file: str | None, line: int) -> bool:
+    """MAVSDK's native log lines into Python logging (logger "mavsdk"), so they go through the one
+    RichHandler above the dashboard instead of being printed raw by the C++ core. Its INFO chatter
+    (connection and parameter bookkeeping) is logged at DEBUG (`-v` shows it)."""
+    py_level = {0: logging.DEBUG, 1: logging.DEBUG, 2: logging.WARNING, 3: logging.ERROR}.get(int(level), logging.INFO)
+    _MAVSDK_LOG.log(py_level, "%s", message.rstrip())
+    return True  # handled: MAVSDK does not print it itself
+
+
+def route_mavsdk_logs() -> None:
+    """Subscribe `_mavsdk_log_to_python` to MAVSDK's log (idempotent; the binding keeps one callback)."""
+    try:
+        from mavsdk.logging import log_subscribe
+    except ImportError:  # an older binding without the log API prints as before
+        return
+    log_subscribe(_mavsdk_log_to_python)
 
 
 class VehicleNotFound(VehicleError):
@@ -346,6 +368,7 @@ class Vehicle:
 @asynccontextmanager
 async def connected(url: str, timeout_s: float = 30.0, command_timeout_s: float = 10.0) -> AsyncIterator[Vehicle]:
     """Connect to the first autopilot on `url` (e.g. ``udpin://0.0.0.0:14540``) and start telemetry."""
+    route_mavsdk_logs()
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as mavsdk:
         try:
