@@ -99,7 +99,8 @@ def write_plan(plan: Plan, path: str | Path) -> Path:
     return p
 
 
-def _tuple3(v) -> tuple[float, float, float]:
+def tuple3(v) -> tuple[float, float, float]:
+    """Three floats from a JSON array (plan files store points as [x, y, z])."""
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
@@ -119,14 +120,14 @@ def plan_from_geojson(doc: dict, source: str = "plan.geojson") -> Plan:
             for f in fields(RowPlan):
                 v = pr[f.name]
                 if f.name in ("start_m", "end_m", "anchor_view_m"):
-                    v = _tuple3(v)
+                    v = tuple3(v)
                 elif f.name == "module_size_px":
                     v = (float(v[0]), float(v[1]))
                 elif f.name == "anchor_module_ids":
                     v = tuple(str(x) for x in v)
                 kw[f.name] = v
             rows.append(RowPlan(**kw))
-        legs = [TransitLeg(pr["leg"], tuple(_tuple3(q) for q in pr["points_m"]), float(pr["distance_m"]),
+        legs = [TransitLeg(pr["leg"], tuple(tuple3(q) for q in pr["points_m"]), float(pr["distance_m"]),
                            float(pr["duration_s"]), pr["to_row"]) for pr in legs_f]
         pk = {}
         for f in fields(PlannerParams):
@@ -134,9 +135,9 @@ def plan_from_geojson(doc: dict, source: str = "plan.geojson") -> Plan:
                 v = meta["params"][f.name]
                 pk[f.name] = tuple(tuple(x) for x in v) if f.name == "geofence_polygon" else v
         return Plan(
-            mission=meta["mission"], when=datetime.fromisoformat(meta["time"]), origin=_tuple3(meta["origin"]),
+            mission=meta["mission"], when=datetime.fromisoformat(meta["time"]), origin=tuple3(meta["origin"]),
             sun_azimuth_deg=float(meta["sun_azimuth_deg"]), sun_elevation_deg=float(meta["sun_elevation_deg"]),
-            sun_dir_enu=_tuple3(meta["sun_dir_enu"]), home_m=_tuple3(meta["home_m"]), rows=tuple(rows),
+            sun_dir_enu=tuple3(meta["sun_dir_enu"]), home_m=tuple3(meta["home_m"]), rows=tuple(rows),
             refusals=tuple(RowRefusal(int(f["row"]), f["reason"], _unwindow(f["window"])) for f in meta["refusals"]),
             transit=tuple(legs), inspection_distance_m=float(meta["inspection_distance_m"]),
             transit_distance_m=float(meta["transit_distance_m"]), total_distance_m=float(meta["total_distance_m"]),

@@ -61,6 +61,7 @@ from inspector.mission.planner import (
     evaluate_viewpoint,
     transit_legs,
 )
+from inspector.mission.plan_io import tuple3
 from inspector.mission.sun import angle_between_deg
 from inspector.plant import Plant
 
@@ -940,10 +941,6 @@ def write_reinspection(rplan: ReinspectionPlan, path: str | Path) -> Path:
     return p
 
 
-def _t3(v) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
-
-
 def read_reinspection(path: str | Path) -> ReinspectionPlan:
     """Read a plan.geojson written by `write_reinspection` (exact round trip)."""
     from inspector.mission.plan_io import plan_from_geojson
@@ -965,15 +962,15 @@ def read_reinspection(path: str | Path) -> ReinspectionPlan:
             pr = f["properties"]
             if pr.get("kind") == "closeup":
                 kw = {fl.name: pr[fl.name] for fl in fields(CloseupPlan)}
-                kw["viewpoint_m"] = _t3(kw["viewpoint_m"])
+                kw["viewpoint_m"] = tuple3(kw["viewpoint_m"])
                 cps.append(CloseupPlan(**kw))
             elif pr.get("kind") == "segment":
                 kw = {fl.name: pr[fl.name] for fl in fields(SegmentPlan) if fl.name != "waypoints"}
                 kw["benches"] = tuple(int(b) for b in kw["benches"])
                 kw["anchor_benches"] = (int(kw["anchor_benches"][0]), int(kw["anchor_benches"][1]))
-                kw["start_m"], kw["end_m"] = _t3(kw["start_m"]), _t3(kw["end_m"])
+                kw["start_m"], kw["end_m"] = tuple3(kw["start_m"]), tuple3(kw["end_m"])
                 kw["targets"] = tuple(kw["targets"])
-                kw["waypoints"] = tuple(Waypoint(w["kind"], _t3(w["position_m"]), w["yaw_deg"], w["gimbal_pitch_deg"],
+                kw["waypoints"] = tuple(Waypoint(w["kind"], tuple3(w["position_m"]), w["yaw_deg"], w["gimbal_pitch_deg"],
                                                  w["speed_m_s"], w["module_id"]) for w in pr["waypoints"])
                 segs.append(SegmentPlan(**kw))
         params = ReinspectionParams(**meta["params"])
