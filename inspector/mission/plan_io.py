@@ -48,9 +48,10 @@ def _lonlath(frame: LocalFrame, pts) -> list[list[float]]:
     return [[round(float(a), 9), round(float(b), 9), round(float(c), 3)] for a, b, c in zip(lon, lat, h)]
 
 
-def _jsonable(v):
+def jsonable(v):
+    """A plan field as JSON: tuples as arrays, non-finite floats as null."""
     if isinstance(v, tuple):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
@@ -61,7 +62,7 @@ def plan_to_geojson(plan: Plan) -> dict:
     frame = LocalFrame(*plan.origin)
     feats = []
     for i, r in enumerate(plan.rows):
-        props = {f.name: _jsonable(getattr(r, f.name)) for f in fields(RowPlan)}
+        props = {f.name: jsonable(getattr(r, f.name)) for f in fields(RowPlan)}
         props.update(kind="row", order=i)
         feats.append({"type": "Feature", "geometry": {"type": "LineString",
                                                       "coordinates": _lonlath(frame, [r.start_m, r.end_m])},
@@ -74,7 +75,7 @@ def plan_to_geojson(plan: Plan) -> dict:
         feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": _lonlath(frame, leg.points_m)},
                       "properties": {"kind": "transit", "order": i, "leg": leg.kind, "to_row": leg.to_row,
                                      "distance_m": leg.distance_m, "duration_s": leg.duration_s,
-                                     "points_m": _jsonable(leg.points_m)}})
+                                     "points_m": jsonable(leg.points_m)}})
     meta = {
         "format": FORMAT, "mission": plan.mission, "time": plan.when.isoformat(), "origin": list(plan.origin),
         "sun_azimuth_deg": plan.sun_azimuth_deg, "sun_elevation_deg": plan.sun_elevation_deg,
@@ -85,7 +86,7 @@ def plan_to_geojson(plan: Plan) -> dict:
         "row_windows": [{"row": r, "windows": [_window(w) for w in ws]} for r, ws in plan.row_windows],
         "refusals": [{"row": f.row, "reason": f.reason, "window": _window(f.window)} for f in plan.refusals],
         "warnings": list(plan.warnings),
-        "params": {f.name: _jsonable(getattr(plan.params, f.name)) for f in fields(PlannerParams)},
+        "params": {f.name: jsonable(getattr(plan.params, f.name)) for f in fields(PlannerParams)},
         "ok": plan.ok,
     }
     return {"type": "FeatureCollection", "plan": meta, "features": feats}

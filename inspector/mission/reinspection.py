@@ -61,7 +61,7 @@ from inspector.mission.planner import (
     evaluate_viewpoint,
     transit_legs,
 )
-from inspector.mission.plan_io import tuple3
+from inspector.mission.plan_io import jsonable, tuple3
 from inspector.mission.sun import angle_between_deg
 from inspector.plant import Plant
 
@@ -893,14 +893,6 @@ def reinspection_planner_from_mission(cfg, reinspection: ReinspectionParams = Re
 # --------------------------------------------------------------------------- plan.geojson
 
 
-def _jsonable(v):
-    if isinstance(v, tuple):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
 def reinspection_to_geojson(rplan: ReinspectionPlan) -> dict:
     """plan.geojson of the `Plan` part plus one Point per close-up (kind "closeup") and one
     LineString per segment path (kind "segment"), and a top-level "reinspection" object."""
@@ -916,13 +908,13 @@ def reinspection_to_geojson(rplan: ReinspectionPlan) -> dict:
         return [[round(float(a), 9), round(float(b), 9), round(float(c), 3)] for a, b, c in zip(lon, lat, h)]
 
     for c in rplan.closeups:
-        props = {f.name: _jsonable(getattr(c, f.name)) for f in fields(CloseupPlan)}
+        props = {f.name: jsonable(getattr(c, f.name)) for f in fields(CloseupPlan)}
         props["kind"] = "closeup"
         doc["features"].append({"type": "Feature", "geometry": {"type": "Point", "coordinates": ll(c.viewpoint_m)[0]},
                                 "properties": props})
     for s in rplan.segments:
-        props = {f.name: _jsonable(getattr(s, f.name)) for f in fields(SegmentPlan) if f.name != "waypoints"}
-        props["waypoints"] = [{f.name: _jsonable(getattr(w, f.name)) for f in fields(Waypoint)} for w in s.waypoints]
+        props = {f.name: jsonable(getattr(s, f.name)) for f in fields(SegmentPlan) if f.name != "waypoints"}
+        props["waypoints"] = [{f.name: jsonable(getattr(w, f.name)) for f in fields(Waypoint)} for w in s.waypoints]
         props["kind"] = "segment"
         doc["features"].append({"type": "Feature", "geometry": {"type": "LineString",
                                                                 "coordinates": ll([w.position_m for w in s.waypoints])},
