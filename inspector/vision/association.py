@@ -141,6 +141,15 @@ def pnp_residual_px(cam: CameraModel, image_px: np.ndarray, world_m: np.ndarray)
     return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - i.reshape(-1, 2)) ** 2, axis=1))))
 
 
+def _gray_frame(image: np.ndarray | None) -> np.ndarray | None:
+    """The frame as 8-bit grey (BGR converted once; grey passed through; None stays None)."""
+    if image is None or image.ndim == 2:
+        return image
+    import cv2
+
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
 class RowChain:
     """The columns of one row in order: chain index k -> (bench, col), metric positions."""
 
@@ -170,6 +179,7 @@ class RowChain:
             widths.append(np.mean([plant.modules[i].width_m for i in idx]))
         self.x_m = np.array(centres) @ axis
         self.width_m = float(np.median(widths))
+        self._x_list = [float(x) for x in self.x_m]  # plain floats: `best_step` runs per spacing
         self.boundaries = {k for k in range(len(self.bench_of) - 1) if self.bench_of[k] != self.bench_of[k + 1]}
         self.plant = plant
 
@@ -188,30 +198,38 @@ class RowChain:
             return float("inf")
         return abs(self.x_m[j] - self.x_m[k]) / self.width_m
 
+    def best_step(self, r: float, k: int, sgn: int) -> int:
+        """Columns n (>= 1) whose model spacing from column k best explains the width ratio r;
+        up to round(r) + 2 columns, so a weak detector's long holes are bridged (beyond the row:
+        the plain pitch 1.02, penalised by 0.5). Same arithmetic as `step_ratio`, in plain floats
+        (it runs once per spacing and seed, ~100 times a frame)."""
+        x, wd, n_k = self._x_list, self.width_m, len(self._x_list)
+        inside = 0 <= k < n_k
+        xk = x[k] if inside else 0.0
+        best, err = 1, float("inf")
+        for n in range(1, max(4, int(round(r)) + 2) + 1):
+            if inside:
+                j = k + sgn * n
+                e = abs(abs(x[j] - xk) / wd - r) if 0 <= j < n_k else abs(n * 1.02 - r) + 0.5
+            else:
+                e = abs(n * 1.0 - r)
+            if e < err:
+                best, err = n, e
+        return best
+
 
 def _sweep(ratios: np.ndarray, seed_i: int, seed_k: int, chain: RowChain, sgn: int) -> np.ndarray:
     """Chain index of every member of a line from one seed, explaining each spacing by the model."""
     n = len(ratios) + 1
-    k = np.full(n, -10**6, int)
-    k[seed_i] = seed_k
+    rs = [float(r) for r in ratios]
+    k = [-10**6] * n
+    k[seed_i] = int(seed_k)
+    step = chain.best_step
     for i in range(seed_i, n - 1):  # forward along the flight
-        k[i + 1] = k[i] + sgn * _best_step(ratios[i], k[i], chain, sgn)
+        k[i + 1] = k[i] + sgn * step(rs[i], k[i], sgn)
     for i in range(seed_i, 0, -1):  # backward
-        k[i - 1] = k[i] - sgn * _best_step(ratios[i - 1], k[i], chain, -sgn)
-    return k
-
-
-def _best_step(r: float, k: int, chain: RowChain, sgn: int) -> int:
-    """Columns n (>= 1) whose model spacing from column k best explains the width ratio r; up to
-    round(r) + 2 columns, so a weak detector's long holes are bridged."""
-    best, err = 1, float("inf")
-    for n in range(1, max(4, int(round(r)) + 2) + 1):
-        e = abs(chain.step_ratio(k, n, sgn) - r) if 0 <= k < len(chain) else abs(n * 1.0 - r)
-        if not np.isfinite(e):
-            e = abs(n * 1.02 - r) + 0.5  # beyond the row: plain pitch, penalised
-        if e < err:
-            best, err = n, e
-    return best
+        k[i - 1] = k[i] - sgn * step(rs[i - 1], k[i], -sgn)
+    return np.array(k, int)
 
 
 class Associator:
@@ -355,9 +373,10 @@ class Associator:
         flight_dir = sgn * self._col_dir(predicted_pose)
         s = infer_structure(dets, self.cam, flight_dir, self.sp)
         t1 = time.perf_counter()
-        anchors = detect_anchors(s, image, self.cam.width, self.cam.height, self.ap)
+        gray = _gray_frame(image)  # one conversion per frame, shared by anchors and tracking
+        anchors = detect_anchors(s, gray, self.cam.width, self.cam.height, self.ap)
         t2 = time.perf_counter()
-        tracks = self.tracker.update(image, s.detections)
+        tracks = self.tracker.update(gray, s.detections)
         t3 = time.perf_counter()
         track_of = np.full(len(s.detections), -1, int)
         ages: dict[int, int] = {}

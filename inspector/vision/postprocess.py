@@ -115,6 +115,98 @@ def mask_to_image_affine(mask_hw: tuple[int, int], image_hw: tuple[int, int],
     return sx, sy, 0.5 * sx - 0.5, 0.5 * sy - 0.5
 
 
+@dataclass(frozen=True, slots=True)
+class MaskRects:
+    """The oriented rectangles of a mask's components as arrays (N boxes, mask px).
+
+    center_px (N, 2), size_px (N, 2) (w, h), angle_rad (N,) follow the :class:`OrientedBox`
+    conventions; contours_px holds each component's outer contour (K, 2) float32; score (N,).
+    """
+
+    center_px: np.ndarray
+    size_px: np.ndarray
+    angle_rad: np.ndarray
+    contours_px: tuple[np.ndarray, ...]
+    score: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.angle_rad)
+
+    def boxes(self) -> list[OrientedBox]:
+        return [OrientedBox((float(c[0]), float(c[1])), (float(z[0]), float(z[1])), float(a))
+                for c, z, a in zip(self.center_px.tolist(), self.size_px.tolist(), self.angle_rad.tolist())]
+
+
+def normalise_cv_rects(center_px: np.ndarray, size_px: np.ndarray, angle_deg: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`box_from_cv_rect` for N rectangles at once (same arithmetic, elementwise).
+
+    Returns (center (N, 2), size (N, 2) (w, h), angle_rad (N,)).
+    """
+    c = np.asarray(center_px, float).reshape(-1, 2)
+    wh = np.array(size_px, float).reshape(-1, 2)
+    a = np.radians(np.asarray(angle_deg, float).reshape(-1))
+    a = (a + np.pi / 2) % np.pi - np.pi / 2
+    hi, lo = a > np.pi / 4, a <= -np.pi / 4
+    swap = hi | lo
+    wh[swap] = wh[swap][:, ::-1]
+    a = np.where(hi, a - np.pi / 2, np.where(lo, a + np.pi / 2, a))
+    return c, wh, a
+
+
+def rect_corners(center_px: np.ndarray, size_px: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) corners TL, TR, BR, BL of N oriented rectangles (:meth:`OrientedBox.corners`)."""
+    a = np.asarray(angle_rad, float).reshape(-1, 1)
+    ew = np.concatenate([np.cos(a), np.sin(a)], axis=1)
+    eh = np.stack([-ew[:, 1], ew[:, 0]], axis=1)
+    c = np.asarray(center_px, float).reshape(-1, 2)
+    z = np.asarray(size_px, float).reshape(-1, 2)
+    hw = ew * z[:, :1] / 2
+    hh = eh * z[:, 1:] / 2
+    return np.stack([c - hw - hh, c + hw - hh, c + hw + hh, c - hw + hh], axis=1)
+
+
+def rects_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: int = 1,
+                    grow_px: float = 0.0, min_area_px: int = 4, grow_frac: float = 0.0) -> MaskRects:
+    """:func:`boxes_from_mask` as arrays (the per-frame path of the U-Net detector).
+
+    One contour trace and one ``minAreaRect`` per component; the normalisation, the growth
+    and everything after it are vectorised over the components.
+    """
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    if open_px > 0:
+        k = np.ones((2 * open_px + 1, 2 * open_px + 1), np.uint8)
+        m = cv2.dilate(cv2.erode(m, k), k)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+    if prob is not None and n > 1:
+        sums = np.bincount(labels.ravel(), weights=np.asarray(prob, np.float64).ravel(), minlength=n)
+        scores = sums / np.maximum(stats[:, cv2.CC_STAT_AREA], 1)
+    else:
+        scores = np.ones(n)
+    keep, cnts, rects = [], [], []
+    st = stats.tolist()
+    for i in range(1, n):
+        x, y, w, h, area = st[i]
+        if area < min_area_px:
+            continue
+        sub = np.equal(labels[y:y + h, x:x + w], i).view(np.uint8)
+        contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if not contours:
+            continue
+        cnt = max(contours, key=len).reshape(-1, 2).astype(np.float32) + np.float32([x, y])
+        keep.append(i)
+        cnts.append(cnt)
+        rects.append(cv2.minAreaRect(cnt))
+    if not keep:
+        z = np.zeros((0, 2))
+        return MaskRects(z, z.copy(), np.zeros(0), (), np.zeros(0))
+    r = np.array([(cx, cy, rw, rh, ang) for (cx, cy), (rw, rh), ang in rects], float)
+    c, wh, a = normalise_cv_rects(r[:, :2], r[:, 2:4], r[:, 4])
+    g = grow_px + grow_frac * wh.min(axis=1)
+    wh = wh + 2 * g[:, None]
+    return MaskRects(c, wh, a, tuple(cnts), np.asarray(scores, float)[keep])
+
+
 def boxes_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: int = 1,
                     grow_px: float = 0.0, min_area_px: int = 4,
                     grow_frac: float = 0.0) -> list[tuple[OrientedBox, np.ndarray, float]]:
@@ -141,33 +233,8 @@ def boxes_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: i
     -------
     list of (box, contour (K, 2) float32 [mask px], score)
     """
-    m = (np.asarray(mask) > 0).astype(np.uint8)
-    if open_px > 0:
-        k = np.ones((2 * open_px + 1, 2 * open_px + 1), np.uint8)
-        m = cv2.dilate(cv2.erode(m, k), k)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
-    if prob is not None and n > 1:
-        sums = np.bincount(labels.ravel(), weights=np.asarray(prob, np.float64).ravel(), minlength=n)
-        scores = sums / np.maximum(stats[:, cv2.CC_STAT_AREA], 1)
-    else:
-        scores = np.ones(n)
-    out: list[tuple[OrientedBox, np.ndarray, float]] = []
-    for i in range(1, n):
-        area = float(stats[i, cv2.CC_STAT_AREA])
-        if area < min_area_px:
-            continue
-        x, y, w, h = (int(stats[i, j]) for j in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
-                                                 cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-        sub = (labels[y:y + h, x:x + w] == i).astype(np.uint8)
-        contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        if not contours:
-            continue
-        cnt = max(contours, key=len).reshape(-1, 2).astype(np.float32) + np.float32([x, y])
-        box = box_from_cv_rect(cv2.minAreaRect(cnt))
-        g = grow_px + grow_frac * min(box.size_px)
-        box = OrientedBox(box.center_px, (box.size_px[0] + 2 * g, box.size_px[1] + 2 * g), box.angle_rad)
-        out.append((box, cnt, float(scores[i])))
-    return out
+    r = rects_from_mask(mask, prob, open_px, grow_px, min_area_px, grow_frac)
+    return [(b, c, float(sc)) for b, c, sc in zip(r.boxes(), r.contours_px, r.score.tolist())]
 
 
 def box_from_contour_hull(contour_px: np.ndarray) -> OrientedBox:

@@ -30,8 +30,7 @@ import numpy as np
 from inspector.errors import WeightsError
 from inspector.types import Detections, ModuleDetection
 from inspector.vision.detector import StageClock, check_image
-from inspector.vision.postprocess import (boxes_from_mask, detection_from_box, map_box,
-                                          mask_to_image_affine)
+from inspector.vision.postprocess import map_box, mask_to_image_affine, rect_corners, rects_from_mask
 from inspector.weights import WeightsEntry, open_model
 
 
@@ -64,9 +63,12 @@ class _SegNet:
     def preprocess(self, image_bgr: np.ndarray) -> np.ndarray:
         cw, ch = self.content_wh
         small = cv2.resize(image_bgr, (cw, ch), interpolation=cv2.INTER_LINEAR)
-        # BGR -> RGB planes into the padded buffer (padding stays 0).
-        chw = small.transpose(2, 0, 1)[::-1].astype(np.float32) * np.float32(1.0 / 255.0)
-        self._buf[0, :, :ch, :cw] = chw
+        # BGR -> RGB planes scaled straight into the padded buffer (padding stays 0; one
+        # contiguous plane per channel: ~4x faster than a strided transpose + astype copy).
+        scale = np.float32(1.0 / 255.0)
+        planes = cv2.split(small)
+        for c_out, plane in enumerate(planes[::-1]):
+            np.multiply(plane, scale, out=self._buf[0, c_out, :ch, :cw], dtype=np.float32)
         return self._buf
 
     def infer(self, x: np.ndarray) -> np.ndarray:
@@ -154,15 +156,27 @@ class UNetDetector:
         `grow_px` / `grow_frac` override the detector's values (calibration after training).
         """
         mask = (prob > self.threshold).astype(np.uint8)
-        affine = mask_to_image_affine(prob.shape[:2], image_hw)
+        sx, sy, ox, oy = mask_to_image_affine(prob.shape[:2], image_hw)
         g = self.grow_px if grow_px is None else grow_px
         gf = self.grow_frac if grow_frac is None else grow_frac
-        mods = []
-        for box, contour, score in boxes_from_mask(mask, prob, self.open_px, g, self.min_area_px, gf):
-            c_img = None
-            if self.keep_contours:
-                c_img = contour * np.float32(affine[:2]) + np.float32(affine[2:])
-            mods.append(detection_from_box(map_box(box, affine), score, c_img))
+        r = rects_from_mask(mask, prob, self.open_px, g, self.min_area_px, gf)
+        if len(r) == 0:
+            return ()
+        if not np.isclose(sx, sy, rtol=1e-6):  # anisotropic map: refit every box (map_box)
+            boxes = [map_box(b, (sx, sy, ox, oy)) for b in r.boxes()]
+            centre = np.array([b.center_px for b in boxes], float)
+            size = np.array([b.size_px for b in boxes], float)
+            angle = np.array([b.angle_rad for b in boxes], float)
+        else:  # the rectangles scale exactly (map_box's isotropic case), all at once
+            centre = np.stack([sx * r.center_px[:, 0] + ox, sy * r.center_px[:, 1] + oy], axis=1)
+            size = np.stack([r.size_px[:, 0] * sx, r.size_px[:, 1] * sy], axis=1)
+            angle = r.angle_rad
+        corners = rect_corners(centre, size, angle)
+        aff = np.float32([sx, sy]), np.float32([ox, oy])
+        mods = [ModuleDetection(corners[i].copy(), (c[0], c[1]), (z[0], z[1]), a, sc,
+                                r.contours_px[i] * aff[0] + aff[1] if self.keep_contours else None)
+                for i, (c, z, a, sc) in enumerate(zip(centre.tolist(), size.tolist(), angle.tolist(),
+                                                      r.score.tolist()))]
         return tuple(mods)
 
 
