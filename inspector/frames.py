@@ -7,10 +7,17 @@ telemetry, so the two can be interpolated against each other.
 
 `Frame.truth` exists only for simulated cameras and is read only by the recorder/evaluation,
 never by the localizer (DESIGN.md).
+
+A source with a second, radiometric thermal camera (the simulated H20T with ``mission.camera =
+"both"``) delivers the thermal frame of the same trigger with the RGB frame: `Frame.thermal_dn`
+(uint16 centi-kelvin, ``T_C = DN * 0.01 - 273.15``, `inspector.thermal`) and its capture time
+`Frame.thermal_t_s`; such a source says so with ``provides_thermal = True``. Sources without one
+leave both at their defaults (None, nan), so every consumer of RGB frames is unchanged.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -28,6 +35,8 @@ class Frame:
     t_s: float  # capture time, application monotonic clock [s]
     image: np.ndarray  # BGR uint8 HxWx3
     truth: Any = None  # simulator only: whatever the camera knows of the truth (for evaluation)
+    thermal_dn: np.ndarray | None = None  # radiometric thermal frame of the same trigger, (H, W) uint16 [cK]
+    thermal_t_s: float = math.nan  # its capture time, application monotonic clock [s]
 
 
 class FrameSource(Protocol):
@@ -57,7 +66,13 @@ class LatestFrame:
 
 
 class ThreadedSource:
-    """Base class: subclasses implement `_capture() -> (image, truth) | None` (None = end)."""
+    """Base class: subclasses implement `_capture() -> (image, truth, t_s) | None` (None = end).
+
+    A source with a thermal camera returns ``(image, truth, t_s, thermal_dn, thermal_t_s)`` and sets
+    ``provides_thermal = True``.
+    """
+
+    provides_thermal = False
 
     def __init__(self, name: str) -> None:
         self._slot = LatestFrame()
@@ -90,8 +105,11 @@ class ThreadedSource:
                 got = self._capture()
                 if got is None:
                     break
-                image, truth, t_s = got
-                self._slot.put(Frame(self._index, t_s, image, truth))
+                image, truth, t_s = got[:3]
+                if len(got) >= 5:
+                    self._slot.put(Frame(self._index, t_s, image, truth, got[3], float(got[4])))
+                else:
+                    self._slot.put(Frame(self._index, t_s, image, truth))
                 self._index += 1
         except Exception as e:  # reported to the controller, which decides (camera stall)
             self._error = f"{type(e).__name__}: {e}"

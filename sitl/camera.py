@@ -20,6 +20,13 @@ hardware-synchronised camera; MAVLink: its arrival time), so telemetry and frame
 from the vehicle's velocity projected into the image over `exposure_s`; an extra delivery
 latency `latency_s` after rendering. `Frame.truth` (a `SimFrameTruth`) is for the recorder
 and evaluation only: the controller never hands it to the localizer.
+
+Thermal (``mission.camera = "both"``): with a `sitl.render_thermal.ThermalRenderer` and the
+`inspector.thermal.ThermalRig`, every `thermal_every`-th frame also carries the radiometric
+640x512 frame of the same trigger (`Frame.thermal_dn`, uint16 centi-kelvin), rendered from the
+TRUE thermal camera pose ``rig.thermal_pose(true RGB pose)`` at the RGB capture time plus
+``rig.time_offset_s`` (`Frame.thermal_t_s`). The camera renders at the processing rate, so one
+thermal frame per processed frame is all the pipeline uses.
 """
 
 from __future__ import annotations
@@ -255,10 +262,14 @@ class SimCamera(ThreadedSource):
     params : SimCameraParams
     seed : renderer noise seed
     with_truth : compute the frame truth (visible modules, gaps) for the recorder
+    thermal_renderer : `sitl.render_thermal.ThermalRenderer` of the same world (None: RGB only)
+    rig : `inspector.thermal.ThermalRig` mounting of the thermal camera (required with thermal_renderer)
+    thermal_every : render the thermal frame on every n-th RGB frame [-]
     """
 
     def __init__(self, world: World, cam: CameraModel, states, params: SimCameraParams = SimCameraParams(),
-                 seed: int = 0, with_truth: bool = True) -> None:
+                 seed: int = 0, with_truth: bool = True, thermal_renderer=None, rig=None,
+                 thermal_every: int = 1) -> None:
         super().__init__("camera-sim")
         self.world, self.cam, self.states, self.params = world, cam, states, params
         self.renderer = Renderer(world, cam, seed=seed)
@@ -270,6 +281,14 @@ class SimCamera(ThreadedSource):
         self.n_stalled = 0
         self.render_ms: list[float] = []
         self.blank_until_s = -math.inf  # vision-loss fault: lens covered until this monotonic time
+        if thermal_renderer is not None and rig is None:
+            raise CameraError("sim camera: a thermal renderer needs the thermal rig (inspector.thermal.h20t_rig())")
+        if int(thermal_every) < 1:
+            raise CameraError(f"sim camera: thermal_every = {thermal_every} must be >= 1")
+        self.thermal_renderer, self.rig, self.thermal_every = thermal_renderer, rig, int(thermal_every)
+        self.provides_thermal = thermal_renderer is not None
+        self.n_thermal = 0
+        self.thermal_ms: list[float] = []
 
     def _true_pose(self, st: CameraState) -> Pose:
         p = np.asarray(self.world.truth.frame.to_enu(st.lon_deg, st.lat_deg, st.alt_m), float).reshape(3)
@@ -318,8 +337,18 @@ class SimCamera(ThreadedSource):
                 truth = None
             self.render_ms.append((time.perf_counter() - t0) * 1e3)
             self.n_rendered += 1
+            thermal = None
+            if self.thermal_renderer is not None and (self.n_rendered - 1) % self.thermal_every == 0:
+                t1 = time.perf_counter()
+                t_th = st.t_monotonic_s + self.rig.time_offset_s
+                thermal = self.thermal_renderer.render_radiometric(self.rig.thermal_pose(pose), t_s=t_th,
+                                                                   noise=p.noise)
+                self.thermal_ms.append((time.perf_counter() - t1) * 1e3)
+                self.n_thermal += 1
             if p.latency_s > 0:
                 time.sleep(p.latency_s)
+            if thermal is not None:
+                return img, truth, st.t_monotonic_s, thermal, t_th
             return img, truth, st.t_monotonic_s
         return None
 

@@ -7,7 +7,10 @@
   H-Alt-like rigid offset and per-bench jitter drawn from [sim.model_offset] and the seed;
 - the embedded simulator process (``python -m sitl.vehicle``) with home at the plan's home,
   wind, GNSS errors and the scheduled or on-demand faults (UDP control channel);
-- the truth-channel receiver and the `SimCamera` rendering the truth from the true pose.
+- the truth-channel receiver and the `SimCamera` rendering the truth from the true pose;
+- with ``mission.camera = "both"`` (`thermal_rows` given) the thermal world (`make_thermal_world`:
+  default weather, one seeded defect of every kind in the inspected rows) and its renderer, so
+  the camera delivers the H20T's radiometric frame with every RGB frame (docs/thermal.md).
 
 Fault specs for `inspector sim --fault` use the simulator grammar (sitl/faults.py) plus two
 application-side kinds, and their time is counted from the START OF THE FIRST ROW INSPECTION
@@ -116,6 +119,16 @@ def sim_lighting(truth: Plant, cfg) -> Lighting:
     return Lighting(sun_dir_enu=tuple(float(v) for v in s.direction_enu))
 
 
+def make_thermal_world(world: World, cfg, rows, defects_per_kind: int = 1):
+    """The thermal world of a simulated thermal mission: `sitl.thermal.ThermalConditions` defaults
+    (25 degC, 2 m/s wind, 850 W/m² beam), the mission's sun, and `defects_per_kind` seeded defects of
+    every kind on the inspected `rows` (off the bench-end columns), drawn from ``sim.seed``."""
+    from sitl.thermal import ThermalConditions, ThermalWorld
+
+    return ThermalWorld.create(world, ThermalConditions(), seed=cfg.sim.seed, defects_per_kind=defects_per_kind,
+                               defect_rows=list(rows))
+
+
 class SimSession:
     """The simulator process + truth receiver + camera of one `inspector sim` run.
 
@@ -128,10 +141,14 @@ class SimSession:
     log_path : simulator stdout/stderr go here
     rtl_alt_m : the vehicle's RTL return height above home [m]
     camera_rate_hz : render rate (default: the processing rate, frames beyond it are never used)
+    thermal_rows : rows carrying seeded thermal defects; given (``mission.camera = "both"``), the
+        camera also renders the radiometric thermal frame of every RGB frame (`tworld`, `rig`,
+        `thermal_cam`); None: RGB only
     """
 
     def __init__(self, world: World, cam, home_enu_m: np.ndarray, cfg, log_path: Path, rtl_alt_m: float,
-                 camera_rate_hz: float | None = None, sim_faults: tuple[str, ...] = ()) -> None:
+                 camera_rate_hz: float | None = None, sim_faults: tuple[str, ...] = (),
+                 thermal_rows=None) -> None:
         self.world, self.cam, self.cfg = world, cam, cfg
         lon, lat, h = world.truth.frame.to_geodetic(np.asarray(home_enu_m, float))
         self.home = (float(lat), float(lon), float(h))
@@ -146,6 +163,19 @@ class SimSession:
         self.states: TruthStateSource | None = None
         self.camera: SimCamera | None = None
         self._log = None
+        self.tworld = self.rig = self.thermal_cam = None
+        if thermal_rows is not None:
+            from inspector.thermal import h20t_rig, h20t_thermal_640
+
+            self.tworld = make_thermal_world(world, cfg, thermal_rows)
+            self.rig, self.thermal_cam = h20t_rig(), h20t_thermal_640()
+
+    def write_thermal_truth(self, folder: Path) -> None:
+        """truth/defects.csv and truth/thermal_conditions.json of the thermal world (no-op without one)."""
+        if self.tworld is not None:
+            from sitl.render_thermal import write_thermal_truth
+
+            write_thermal_truth(self.tworld, folder, self.rig)
 
     def start(self, timeout_s: float = 30.0) -> None:
         s = self.cfg.sim
@@ -175,10 +205,15 @@ class SimSession:
                 raise SimulatorError(f"simulator not ready within {timeout_s:.0f} s (log {self.log_path})")
             time.sleep(0.1)
         r = self.cfg.sim.render
+        thermal = None
+        if self.tworld is not None:
+            from sitl.render_thermal import ThermalRenderer
+
+            thermal = ThermalRenderer(self.tworld, self.thermal_cam, seed=self.cfg.sim.seed)
         self.camera = SimCamera(self.world, self.cam, self.states,
                                 SimCameraParams(rate_hz=self.camera_rate_hz, exposure_ev=r.exposure_ev,
                                                 motion_blur=r.motion_blur, noise=r.noise_sigma > 0),
-                                seed=self.cfg.sim.seed)
+                                seed=self.cfg.sim.seed, thermal_renderer=thermal, rig=self.rig)
         self.camera.start()
 
     def send_fault(self, line: str, timeout_s: float = 2.0) -> str:

@@ -25,7 +25,10 @@ to uint16 centi-kelvin (`inspector.thermal.dn_from_celsius`).
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -35,8 +38,8 @@ from inspector.thermal import dn_from_celsius
 from inspector.types import Pose
 
 from sitl.render import _BASE_TEXEL_M, _NEAR_M, RenderTruth, Renderer, _clip_halfplane
-from sitl.thermal import (K0, ThermalWorld, cell_quad_fractions, glass_emissivity, thermal_back_texture,
-                          thermal_bench_texture)
+from sitl.thermal import (K0, ThermalWorld, cell_quad_fractions, defects_csv, glass_emissivity,
+                          thermal_back_texture, thermal_bench_texture)
 
 
 class ThermalRenderer(Renderer):
@@ -286,3 +289,29 @@ class ThermalRenderer(Renderer):
                 img += rng.normal(0.0, self.netd_k, img.shape).astype(np.float32)
         rt = self._truth(pose, order, quads, serial, masks) if truth else None
         return img, rt
+
+
+def write_thermal_truth(tworld: ThermalWorld, folder: Path, rig=None) -> None:
+    """The thermal truth of a simulated run (the thermal datasets' format, docs/thermal.md).
+
+    - ``defects.csv``: ``module_id,kind,delta_k,cells`` (`sitl.thermal.defects_csv`);
+    - ``thermal_conditions.json``: ``conditions`` (weather, emissivities), ``sun_dir_enu``,
+      ``module_poa_w_m2`` and ``module_nominal_c`` (healthy surface temperature incl. the module's
+      random offset [degC]) per truth module id, ``sky_zenith_c``, ``sky_hemispherical_c``,
+      ``ground_sun_c`` and the ``rig`` (`ThermalRig.to_json_dict`) when given.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    plant = tworld.world.truth
+    cond = tworld.cond
+    (folder / "defects.csv").write_text(defects_csv(tworld.defects))
+    doc = {"conditions": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cond).items()},
+           "sun_dir_enu": [float(v) for v in tworld.world.lighting.sun],
+           "sky_zenith_c": round(float(tworld.sky_k(math.pi / 2)) - K0, 3),
+           "sky_hemispherical_c": round(tworld.hemispherical_sky_k() - K0, 3),
+           "ground_sun_c": round(tworld.ground_sun_k() - K0, 3),
+           "module_poa_w_m2": {plant.ids[i]: round(float(v), 1) for i, v in enumerate(tworld.modules.poa_w_m2)},
+           "module_nominal_c": {plant.ids[i]: round(float(v) - K0, 3) for i, v in enumerate(tworld.modules.nominal_k)}}
+    if rig is not None:
+        doc["rig"] = rig.to_json_dict()
+    (folder / "thermal_conditions.json").write_text(json.dumps(doc, indent=1))

@@ -17,8 +17,12 @@ from inspector.plant import LayoutSpec, generate_layout, save_plant
 REPO = Path(__file__).resolve().parents[1]
 
 
-def short_mission(folder: Path, cols: int = 12, extra: str = "", seed: int = 1) -> Path:
-    """Write short.geojson (3 rows of one bench, row 1 inspected) and short.toml; return the TOML."""
+def short_mission(folder: Path, cols: int = 12, extra: str = "", seed: int = 1, mission_extra: str = "") -> Path:
+    """Write short.geojson (3 rows of one bench, row 1 inspected) and short.toml; return the TOML.
+
+    extra : TOML appended at the end (whole sections); mission_extra : lines added to [mission]
+    (e.g. 'camera = "both"')
+    """
     folder.mkdir(parents=True, exist_ok=True)
     spec = LayoutSpec(benches_cols=((cols,), (cols,), (cols,)), lines_per_bench=2, orientation="portrait",
                       row_pitch_m=7.5, first_row_origin_m=(-cols / 2.0, -7.5, 0.0))
@@ -30,6 +34,7 @@ plant = "short.geojson"
 time = 2026-06-21T10:00:00+02:00
 rows = [1]
 coverage_threshold = 0.99
+{mission_extra}
 
 [camera]
 width = 960

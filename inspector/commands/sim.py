@@ -9,6 +9,11 @@ Writes the run folder (DESIGN.md "Outputs of a run") with summary.json, report.m
 coverage.geojson, patches/ and its own flight folder (flight/: processed frames, telemetry,
 truth) that `inspector replay` / `inspector eval` can score. Exit 0 only when the vehicle
 landed and the coverage reached the mission's threshold.
+
+``mission.camera = "both"``: the session also simulates the H20T thermal camera (a thermal world
+with one seeded defect of every kind in the inspected rows, truth/defects.csv and
+truth/thermal_conditions.json) and the run writes radiometric patches (thermal_patches/,
+thermal_patches.csv; docs/thermal.md).
 """
 
 from __future__ import annotations
@@ -81,7 +86,10 @@ def run(args: argparse.Namespace) -> int:
     world.save_offset(run_dir / "truth" / "offset.json")
     rtl_alt = float(max(rp.anchor_view_m[2] for rp in plan.rows) - plan.home_m[2]) + 3.0
     sim_faults = []
-    session = SimSession(world, cam, home_true, cfg, run_dir / "sim.log", rtl_alt_m=max(8.0, rtl_alt))
+    both = getattr(cfg.mission, "camera", "rgb") == "both"
+    session = SimSession(world, cam, home_true, cfg, run_dir / "sim.log", rtl_alt_m=max(8.0, rtl_alt),
+                         thermal_rows=[rp.row for rp in plan.rows] if both else None)
+    session.write_thermal_truth(run_dir / "truth")
     log.info("run folder %s; detector %s; %d row(s); faults: %s", run_dir, method, len(plan.rows),
              ", ".join(f.spec for f in faults) or "none")
 
@@ -110,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         save_plant(world.truth, run_dir / "truth" / "plant_truth.geojson")
         mr = MissionRun(cfg, model, plan, cam, detector, method, session.camera, run_dir, headless=args.headless,
                         truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
-                        faults=[f.spec for f in faults], notes=[note] if note else [])
+                        faults=[f.spec for f in faults], notes=[note] if note else [],
+                        thermal_rig=session.rig, thermal_cam=session.thermal_cam)
         try:
             result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
         except KeyboardInterrupt:
@@ -128,5 +137,9 @@ def run(args: argparse.Namespace) -> int:
              "setpoints %s Hz, p99 gap %s s", s["outcome"], s["landed"], 100 * s["coverage"],
              s["modules_with_valid_patch"], s["modules_total"], s["standoff_rms_m"], s["view_angle_err_p95_deg"],
              s["setpoint_rate_hz"], s["setpoint_gap_p99_s"])
+    if "thermal_modules_with_patch" in s:
+        log.info("thermal: %d/%d modules with a radiometric patch (%.1f%%); hottest %s", s["thermal_modules_with_patch"],
+                 s["modules_total"], 100 * s["thermal_coverage"],
+                 ", ".join(f"{r['module_id']} {r['delta_max_k']:+.1f} K" for r in s["thermal_top5"][:3]))
     print(f"run folder: {run_dir}")
     return 0 if s["success"] else 1

@@ -903,6 +903,23 @@ class MissionRun:
     params: ControllerParams = field(default_factory=ControllerParams)
     controller: "MissionController | None" = None
     notes: list = field(default_factory=list)  # preflight notes (detector fallback) for events.log/summary
+    thermal_rig: object = None  # inspector.thermal.ThermalRig (mission.camera = "both")
+    thermal_cam: object = None  # thermal CameraModel (mission.camera = "both")
+
+
+def check_thermal_source(mr: MissionRun) -> bool:
+    """Whether the run cuts radiometric patches (``mission.camera = "both"``); raises a ConfigError
+    before anything flies when the camera source delivers no thermal frames (e.g. `inspector fly`
+    with a cv2 camera: there is no thermal source for a real vehicle yet)."""
+    from inspector.errors import ConfigError
+
+    if getattr(mr.cfg.mission, "camera", "rgb") != "both":
+        return False
+    if not getattr(mr.camera, "provides_thermal", False) or mr.thermal_rig is None or mr.thermal_cam is None:
+        raise ConfigError(f"mission.camera = 'both': the camera source ({type(mr.camera).__name__}) delivers no "
+                          f"thermal frames (only `inspector sim` simulates the thermal camera yet); fly with "
+                          f"mission.camera = 'rgb' or use inspector sim")
+    return True
 
 
 def prepare_run_folder(mr: MissionRun, source: str) -> tuple[object, object, object]:
@@ -947,9 +964,19 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
     from inspector.mission.report import build_summary, write_report, write_summary
     from inspector.mission.vehicle import connected
 
+    thermal = None
+    if check_thermal_source(mr):
+        from inspector.vision.thermal_patches import ThermalPatcher, ThermalPatchParams, ThermalPatchStore
+
+        t = mr.cfg.thermal
+        tstore = ThermalPatchStore(mr.run_dir, ThermalPatchParams(max_view_angle_deg=t.max_view_angle_deg,
+                                                                  max_gsd_mm_px=t.max_gsd_mm_px))
+        thermal = ThermalPatcher(tstore, mr.thermal_rig, mr.thermal_cam, mr.cam)
+        mr.thermal_rig.save(Path(mr.run_dir) / "thermal_rig.json")
+        mr.thermal_cam.save(Path(mr.run_dir) / "thermal_camera.json")
     run, flight, store = prepare_run_folder(mr, source)
     pipeline = FramePipeline(mr.plant, mr.cam, mr.detector, LocalizerParams.from_config(mr.cfg.localization), store,
-                             run, flight)
+                             run, flight, thermal=thermal)
     ctl = MissionController(mr.cfg, mr.plant, mr.plan, pipeline, mr.camera, run, flight, mr.params, mr.headless,
                             mr.truth_probe, mr.on_phase)
     mr.controller = ctl
@@ -984,8 +1011,13 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
         if result is None:
             result = MissionResult("aborted: interrupted", False, tuple(ctl._rows_done), tuple(ctl.events), ctl.stats,
                                    ctl.now(), pipeline.n_frames)
+        extra = None
+        if thermal is not None:
+            from inspector.mission.report import thermal_summary
+
+            extra = thermal_summary(thermal.store.close(), ids, thermal)
         summary = build_summary(result, len(ids), done, mr.cfg.mission.coverage_threshold, mr.faults,
-                                mr.detector_name)
+                                mr.detector_name, extra)
         if mr.notes:
             summary["preflight_notes"] = list(mr.notes)
         write_summary(mr.run_dir, summary)

@@ -9,6 +9,8 @@ Everything here is synchronous; the controller runs `FramePipeline.process` in
       -> Associator.update (structure, anchors, tracking, ids of the inspected row)
       -> Localizer.process (EPnP + filter)        estimation/
       -> patches of the associated modules (PatchStore, best N per module)
+      -> camera = "both": their radiometric patches from the thermal frame of the same trigger
+         (ThermalPatcher: model corners through the localized RGB pose and the rig)
       -> detections.jsonl / poses.csv lines (RunWriter) and the flight folder (FlightFolderWriter)
 """
 
@@ -197,6 +199,7 @@ class FrameResult:
     total_ms: float
     plausible: bool = False  # set by the controller: the implied vision offset is within its bound
     note: str = ""  # a pipeline event worth logging (re-anchoring), "" otherwise
+    thermal_written: int = 0  # radiometric patches that became their module's best in this frame
 
 
 class FramePipeline:
@@ -211,12 +214,17 @@ class FramePipeline:
     patch_store : PatchStore (None: no patches)
     run : RunWriter for detections.jsonl / poses.csv (None: not written)
     flight : FlightFolderWriter of the run's own flight folder (None: not written)
+    thermal : `inspector.vision.thermal_patches.ThermalPatcher` (camera = "both"): every module with a
+        valid RGB patch in a frame that carries a thermal frame (`Frame.thermal_dn`) also gets its
+        radiometric patch offered; None: RGB only
     """
 
     def __init__(self, plant: Plant, cam: CameraModel, detector, localizer_params: LocalizerParams,
                  patch_store: PatchStore | None = None, run=None, flight=None,
-                 patch_params: PatchParams = PatchParams()) -> None:
+                 patch_params: PatchParams = PatchParams(), thermal=None) -> None:
         self.plant, self.cam, self.detector = plant, cam, detector
+        self.thermal = thermal
+        self.thermal_sync_tol_s = 0.005  # thermal and RGB triggers closer than this share the pose [s]
         self.localizer_params = localizer_params
         self.patch_store, self.run, self.flight = patch_store, run, flight
         self.patch_params = patch_params
@@ -277,6 +285,20 @@ class FramePipeline:
         if self.tel_history is None:
             return None
         return self.tel_history.displacement_enu_m(t0_s, t1_s)
+
+    def thermal_pose(self, pose: Pose, frame) -> Pose | None:
+        """The RGB pose at the thermal frame's trigger (``thermal_t_s - rig.time_offset_s``): the frame's
+        pose, moved by the telemetry displacement when the triggers differ; None when that is unknown."""
+        t_th = getattr(frame, "thermal_t_s", math.nan)
+        if not math.isfinite(t_th):
+            return pose
+        dt = t_th - self.thermal.rig.time_offset_s - frame.t_s
+        if abs(dt) <= self.thermal_sync_tol_s:
+            return pose
+        d = self._moved_since(min(frame.t_s, frame.t_s + dt), max(frame.t_s, frame.t_s + dt))
+        if d is None:
+            return None
+        return Pose(pose.r_world_from_cam, pose.position_m + (d if dt > 0 else -d))
 
     def process(self, frame, tel: TelemetrySample | None, save_patches: bool) -> FrameResult:
         """Run the whole per-frame chain on one Frame (inspector.frames.Frame)."""
@@ -340,6 +362,7 @@ class FramePipeline:
             cam_vehicle = pos
         n_assoc = 0
         written = 0
+        thermal_written = 0
         ids: list[str | None] = [None] * len(dets.modules)
         tracks: list[int | None] = [None] * len(dets.modules)
         gaps: list[dict] = []
@@ -359,6 +382,8 @@ class FramePipeline:
                                               float(np.linalg.norm(pose.position_m - cam_vehicle + self.gnss_jump_m))
                                               <= self.max_offset_m)
             if save_patches and self.patch_store is not None and plausible and est.status in ("pnp", "predicted"):
+                thermal_dn = getattr(frame, "thermal_dn", None) if self.thermal is not None else None
+                pose_th = self.thermal_pose(pose, frame) if thermal_dn is not None else None
                 for x in a.detections:
                     if not x.module_id or x.module_id not in self.inspect_ids:
                         continue
@@ -370,6 +395,10 @@ class FramePipeline:
                                                detected_corners_px=corners)
                     if self.patch_store.offer(x.module_id, frame.index, frame.t_s, pose, patch, q):
                         written += 1
+                    if pose_th is not None and patch is not None and q.valid:
+                        thermal_written += self.thermal.offer(thermal_dn, frame.index, frame.thermal_t_s, pose_th,
+                                                              x.module_id, m.row, self.plant.corners_m[mi], m.width_m,
+                                                              m.height_m, x.detection.center_px)
         fd = Detections(tuple(mods), dets.timings_ms, dets.method)
         if self.run is not None:
             self.run.detections(frame.index, frame.t_s, fd, ids, tracks, gaps, bench_end,
@@ -390,7 +419,7 @@ class FramePipeline:
         t2 = time.perf_counter()
         return FrameResult(frame.index, frame.t_s, est, len(dets.modules), n_assoc, bench_end,
                            a.status if a is not None else "none", written, cam_vehicle,
-                           (t1 - t0) * 1e3, (t2 - t0) * 1e3, note=note)
+                           (t1 - t0) * 1e3, (t2 - t0) * 1e3, note=note, thermal_written=thermal_written)
 
 
 def seed_association_from_pose(associator: Associator, association, pose: Pose, max_frac: float = 0.3,

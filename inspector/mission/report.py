@@ -9,6 +9,13 @@ without the vision offset: every sample moved by the offset the vision estimated
 vehicle tracks its setpoint in its own GNSS frame, so that is where a GNSS-only setpoint would
 have put the camera), ``setpoint_gap_max_s``, ``frames_processed``, ``processing_fps``,
 ``detector``, ``detector_ms_median``, ``rows_done``, ``duration_s``, ``events_tail``.
+
+With ``mission.camera = "both"`` (`thermal_summary`): ``thermal_modules_with_patch`` (inspected
+modules with a radiometric patch), ``thermal_coverage`` (that / ``modules_total``),
+``thermal_patches_csv`` (the per-module statistics table, keyed by ``module_id`` like
+patches.csv), ``thermal_top5`` (the five largest ``delta_max_k``: module_id, max_c, delta_max_k,
+rank), ``thermal_quads_offered`` / ``thermal_quads_outside`` (RGB patches offered to the thermal
+frame / whose quad was not fully inside it). ``success`` stays the RGB criterion.
 """
 
 from __future__ import annotations
@@ -72,6 +79,27 @@ def build_summary(result, modules_total: int, modules_with_valid_patch: int, cov
     return s
 
 
+def thermal_summary(rows: list[dict], inspected_ids, patcher=None) -> dict:
+    """summary.json fields of the radiometric patches (module docstring).
+
+    Parameters
+    ----------
+    rows : `ThermalPatchStore.close()` rows (THERMAL_CSV_FIELDS), ranked
+    inspected_ids : module ids of the planned rows
+    patcher : the mission's `ThermalPatcher` (offer counters), or None
+    """
+    ids = set(inspected_ids)
+    n = sum(1 for r in rows if r["module_id"] in ids)
+    top = sorted(rows, key=lambda r: r["rank"])[:5]
+    out = {"thermal_modules_with_patch": n, "thermal_coverage": round(n / len(ids), 4) if ids else 0.0,
+           "thermal_patches_csv": "thermal_patches.csv",
+           "thermal_top5": [{k: r[k] for k in ("module_id", "max_c", "delta_max_k", "rank")} for r in top]}
+    if patcher is not None:
+        out["thermal_quads_offered"] = int(patcher.n_offered)
+        out["thermal_quads_outside"] = int(patcher.n_outside)
+    return out
+
+
 def write_report(run_dir: Path, summary: dict, result, plan, plant, coverage_doc: dict | None) -> None:
     """report.md and report.png (plan vs flown, coverage map, errors, GNSS-only vs closed loop)."""
     run_dir = Path(run_dir)
@@ -101,7 +129,18 @@ def write_report(run_dir: Path, summary: dict, result, plan, plant, coverage_doc
              "The GNSS-only line moves every flown sample by the model-minus-vehicle offset that vision "
              "estimated: the vehicle tracks its setpoints in its own GNSS frame, so a setpoint without that "
              "offset puts the true camera exactly there.", "",
-             f"Faults: {', '.join(summary['faults']) or 'none'}", "", png, "", "## Events", "", "```"]
+             f"Faults: {', '.join(summary['faults']) or 'none'}", ""]
+    if "thermal_modules_with_patch" in summary:
+        lines += ["## Thermal (radiometric patches)", "",
+                  f"Modules with a radiometric patch: **{summary['thermal_modules_with_patch']} / "
+                  f"{summary['modules_total']}** ({summary['thermal_coverage']:.1%}); statistics per module in "
+                  f"`{summary['thermal_patches_csv']}`, 16-bit TIFFs (T_C = DN * 0.01 - 273.15) in "
+                  f"`thermal_patches/`.", "", "Hottest modules (max minus the row median):", "",
+                  "| rank | module | max [degC] | delta max [K] |", "|---|---|---|---|"]
+        lines += [f"| {r['rank']} | {r['module_id']} | {r['max_c']:.2f} | {r['delta_max_k']:+.2f} |"
+                  for r in summary["thermal_top5"]]
+        lines += [""]
+    lines += [png, "", "## Events", "", "```"]
     lines += list(result.events) + ["```", ""]
     (run_dir / "report.md").write_text("\n".join(lines))
 

@@ -17,6 +17,12 @@ side (drops the frame and the edge pixels mixed with the background):
 
 The store writes ``thermal_patches/<module_id>/<frame>.tiff`` as patches come and
 ``thermal_patches.csv`` (or the name given) with the statistics when closed.
+
+`ThermalPatcher` is what the mission pipeline calls with ``mission.camera = "both"``: for a module
+it cut an RGB patch of, the model corners go through the localized RGB pose and the rig into the
+thermal frame (`inspector.thermal.map_module_to_thermal`), the quad is shifted onto the RGB
+detection centre mapped into the thermal frame (as the RGB patches are shifted onto the
+detection), and the radiometric patch is offered to the store.
 """
 
 from __future__ import annotations
@@ -29,8 +35,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from inspector.camera import CameraModel, inside_image
 from inspector.errors import InspectorError
-from inspector.thermal import celsius_from_dn
+from inspector.thermal import ThermalRig, celsius_from_dn, map_module_to_thermal, map_quad_rgb_to_thermal
+from inspector.types import Pose
+from inspector.vision.patches import view_geometry
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,3 +201,73 @@ def top_fraction(rows: list[dict], fraction: float = 0.01) -> list[str]:
     """Module ids ranked in the top `fraction` by delta_max_k (at least one)."""
     k = max(1, math.ceil(fraction * len(rows)))
     return [r["module_id"] for r in sorted(rows, key=lambda r: r["rank"])[:k]]
+
+
+class ThermalPatcher:
+    """RGB-localized module -> radiometric patch of the thermal frame of the same trigger.
+
+    Parameters
+    ----------
+    store : where the patches go (best per module)
+    rig : thermal camera mounting relative to the RGB camera
+    thermal_cam : thermal intrinsics (640x512 H20T: `inspector.thermal.h20t_thermal_640`)
+    rgb_cam : RGB intrinsics (to map the RGB detection centre into the thermal frame)
+    margin_px : the thermal quad must be this far inside the thermal image [px]
+    max_shift_frac : a detection-centre correction larger than this fraction of the quad's smaller
+        side is not trusted (the quad stays as projected) [-]
+    """
+
+    def __init__(self, store: ThermalPatchStore, rig: ThermalRig, thermal_cam: CameraModel, rgb_cam: CameraModel,
+                 margin_px: float = 2.0, max_shift_frac: float = 0.5) -> None:
+        self.store, self.rig, self.thermal_cam, self.rgb_cam = store, rig, thermal_cam, rgb_cam
+        self.margin_px, self.max_shift_frac = float(margin_px), float(max_shift_frac)
+        self.n_offered = 0
+        self.n_outside = 0
+        self.n_kept = 0
+
+    def thermal_quad(self, pose_rgb: Pose, corners_m: np.ndarray,
+                     detected_center_rgb_px: tuple[float, float] | None = None) -> np.ndarray | None:
+        """(4, 2) distorted thermal pixels of a module (None: behind the thermal camera)."""
+        c = np.asarray(corners_m, float).reshape(4, 3)
+        quad, depth = map_module_to_thermal(c, pose_rgb, self.rig, self.thermal_cam)
+        if (depth <= 0).any():
+            return None
+        if detected_center_rgb_px is not None:
+            n = np.cross(c[3] - c[0], c[1] - c[0])
+            ctr = map_quad_rgb_to_thermal(np.asarray(detected_center_rgb_px, float).reshape(1, 2), self.rgb_cam,
+                                          pose_rgb, c.mean(axis=0), n, self.rig, self.thermal_cam)[0]
+            shift = ctr - quad.mean(axis=0)
+            side = min(np.linalg.norm(quad[1] - quad[0]), np.linalg.norm(quad[3] - quad[0]))
+            if np.isfinite(shift).all() and np.linalg.norm(shift) <= self.max_shift_frac * side:
+                quad = quad + shift
+        return quad
+
+    def offer(self, frame_dn: np.ndarray, frame: int, t_s: float, pose_rgb: Pose, module_id: str, row: int,
+              corners_m: np.ndarray, width_m: float, height_m: float,
+              detected_center_rgb_px: tuple[float, float] | None = None) -> bool:
+        """Cut the module's radiometric patch from `frame_dn` and offer it to the store.
+
+        Parameters
+        ----------
+        frame_dn : (H, W) uint16 radiometric thermal frame
+        frame, t_s : frame number and thermal capture time [s]
+        pose_rgb : T_world_from_rgb at the thermal frame's trigger, in the frame of `corners_m`
+        module_id, row : the module and its row (the statistics' reference group)
+        corners_m : (4, 3) model corners TL, TR, BR, BL [m]
+        width_m, height_m : module size [m]
+        detected_center_rgb_px : the RGB detection's centre (distorted RGB pixels), or None
+
+        Returns
+        -------
+        True when the patch became the module's best
+        """
+        self.n_offered += 1
+        quad = self.thermal_quad(pose_rgb, corners_m, detected_center_rgb_px)
+        if quad is None or not inside_image(self.thermal_cam, quad, self.margin_px).all():
+            self.n_outside += 1
+            return False
+        dist, view, gsd = view_geometry(self.rig.thermal_pose(pose_rgb), corners_m, self.thermal_cam.fx)
+        patch = radiometric_patch(frame_dn, quad, width_m, height_m, self.store.params)
+        kept = self.store.offer(module_id, row, frame, t_s, patch, dist, view, gsd)
+        self.n_kept += kept
+        return kept
