@@ -191,6 +191,9 @@ class Localizer:
         self.params = params
         self.associator = associator
         self.filter: PoseFilter = params.make_filter()
+        # the PnP covariance (12 extra projections) feeds only the bias EKF; the paper's filter
+        # weighs PnP by eps_r alone
+        self._pnp_cov = params.filter != "paper"
         self._last_t_s = -math.inf
 
     # ---------------------------------------------------------------- telemetry
@@ -264,7 +267,7 @@ class Localizer:
         else:
             res = estimate_pose(corr.image_px, corr.world_m, self.cam, refine=self.params.pnp_refine,
                                 min_points=self.params.min_points, reject_outliers=self.params.reject_outliers,
-                                outlier_px=self.params.outlier_px)
+                                outlier_px=self.params.outlier_px, with_covariance=self._pnp_cov)
             if res.ok:
                 keep = res.inliers if res.inliers is not None else np.ones(len(corr.module_ids), bool)
                 ids = tuple(m for m, k in zip(corr.module_ids, keep) if k)

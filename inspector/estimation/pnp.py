@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inspector.camera import CameraModel, project_points
+from inspector.camera import CameraModel, distort_normalized, project_points
 from inspector.types import Pose
 
 #: Smallest / largest singular value of the centred world points below which they are a line.
@@ -130,20 +130,26 @@ def pose_covariance(cam: CameraModel, pose: Pose, world_m: np.ndarray, sigma_px:
     Numerical central-difference Jacobian of the distorted projections; Sigma = sigma^2 (J^T J)^-1.
     Returns None when J^T J is singular (degenerate geometry).
     """
-    n = world_m.shape[0]
-    jac = np.empty((2 * n, 6))
+    pts = np.asarray(world_m, float).reshape(-1, 3)
+    n = pts.shape[0]
     h_rot, h_pos = 1e-6, 1e-5
+    # the 12 perturbed poses (+h, -h per parameter), projected in one batch
+    rs, cs, hs = [], [], []
     for k in range(6):
         d = np.zeros(6)
         h = h_rot if k < 3 else h_pos
         d[k] = h
-        cols = []
+        hs.append(h)
         for sgn in (1.0, -1.0):
-            r = so3_exp(sgn * d[:3]) @ pose.r_world_from_cam
-            c = pose.position_m + sgn * d[3:]
-            px, _ = project_points(cam, Pose(r, c), world_m)
-            cols.append(px.reshape(-1))
-        jac[:, k] = (cols[0] - cols[1]) / (2 * h)
+            rs.append(so3_exp(sgn * d[:3]) @ pose.r_world_from_cam)
+            cs.append(pose.position_m + sgn * d[3:])
+    r_b, c_b = np.array(rs), np.array(cs)  # (12, 3, 3), (12, 3)
+    pc = np.matmul(pts[None] - c_b[:, None], r_b)  # (12, N, 3) camera coordinates
+    z = pc[..., 2]
+    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    dist = distort_normalized(cam, (pc[..., :2] / zs[..., None]).reshape(-1, 2)).reshape(12, n, 2)
+    px = np.stack([cam.fx * dist[..., 0] + cam.cx, cam.fy * dist[..., 1] + cam.cy], axis=2).reshape(12, 2 * n)
+    jac = ((px[0::2] - px[1::2]) / (2 * np.array(hs))[:, None]).T  # (2N, 6)
     jtj = jac.T @ jac
     if np.linalg.cond(jtj) > 1e14:
         return None

@@ -21,6 +21,7 @@ mid-height of the bench (DESIGN.md), in distorted pixels.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -102,18 +103,24 @@ def patch_histogram(gray: np.ndarray, centre_px: np.ndarray, along: np.ndarray, 
     import cv2
 
     a = np.asarray(along, float) / np.linalg.norm(along)
-    n = np.array([-a[1], a[0]])
-    c = np.asarray(centre_px, float)
-    quad = np.array([c - a * half_len_px - n * half_h_px, c + a * half_len_px - n * half_h_px,
-                     c + a * half_len_px + n * half_h_px, c - a * half_len_px + n * half_h_px])
+    ax, ay = float(a[0]), float(a[1])
+    nx, ny = -ay, ax
+    cx, cy = float(centre_px[0]), float(centre_px[1])
+    hl, hh = float(half_len_px), float(half_h_px)
+    # corners c -+ a*hl -+ n*hh in plain floats (~3x faster than small numpy arrays, same values)
+    xs = (cx - ax * hl - nx * hh, cx + ax * hl - nx * hh, cx + ax * hl + nx * hh, cx - ax * hl + nx * hh)
+    ys = (cy - ay * hl - ny * hh, cy + ay * hl - ny * hh, cy + ay * hl + ny * hh, cy - ay * hl + ny * hh)
     h, w = gray.shape[:2]
-    x0, y0 = np.floor(quad.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(quad.max(axis=0)).astype(int) + 1
+    if not all(map(math.isfinite, xs + ys)):
+        return None
+    x0, y0 = math.floor(min(xs)), math.floor(min(ys))
+    x1, y1 = math.ceil(max(xs)) + 1, math.ceil(max(ys)) + 1
     if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
         return None
     roi = gray[y0:y1, x0:x1]
     mask = np.zeros(roi.shape, np.uint8)
-    cv2.fillPoly(mask, [np.round(quad - [x0, y0]).astype(np.int32)], 255)
+    poly = np.array([[round(x - x0), round(y - y0)] for x, y in zip(xs, ys)], np.int32)
+    cv2.fillPoly(mask, [poly], 255)
     hist = cv2.calcHist([roi], [0], mask, [bins], [0, 256]).ravel()
     total = float(hist.sum())  # = pixels under the mask (uint8 values all fall in [0, 256))
     if total == 0:
