@@ -290,6 +290,15 @@ def fit_lines(centers_px: np.ndarray, residual_px: float, flight_dir_px: np.ndar
     Each accepted line is refined by total least squares on its inliers. Returns inlier index
     arrays, one per line; a point belongs to at most one line.
     """
+    return [g for g, _ in _fit_lines_tls(centers_px, residual_px, flight_dir_px, min_points, max_angle_deg,
+                                         trials, seed)]
+
+
+def _fit_lines_tls(centers_px: np.ndarray, residual_px: float, flight_dir_px: np.ndarray, min_points: int = 3,
+                   max_angle_deg: float = 20.0, trials: int = 400,
+                   seed: int = 0) -> list[tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]]:
+    """`fit_lines` plus each line's final TLS fit (point, direction) on its members, so the
+    caller does not refit it (same values as ``_tls_line(centers_px[g], flight_dir_px)``)."""
     pts = np.asarray(centers_px, float)
     fd = np.asarray(flight_dir_px, float) / np.linalg.norm(flight_dir_px)
     remaining = np.arange(len(pts))
@@ -324,19 +333,24 @@ def fit_lines(centers_px: np.ndarray, residual_px: float, flight_dir_px: np.ndar
         if len(members) < min_points:
             break
         # refine (two rounds of TLS + re-selection)
+        fitted = None  # (members, TLS) of the last fit: reused when the selection did not change
         for _ in range(2):
             c, d = _tls_line(p[members], fd)
+            fitted = (members, (c, d))
             n2 = np.array([-d[1], d[0]])
             members_new = np.flatnonzero(np.abs((p - c) @ n2) < residual_px)
             if len(members_new) < min_points:
                 break
             members = members_new
-        c, d = _tls_line(p[members], fd)
+        if fitted is not None and np.array_equal(fitted[0], members):
+            c, d = fitted[1]
+        else:
+            c, d = _tls_line(p[members], fd)
         if abs(d @ fd) < cos_max:
             # the refined line is too steep: drop the seed points' claim and stop trying this set
             remaining = np.delete(remaining, members[:1])
             continue
-        lines.append(remaining[members])
+        lines.append((remaining[members], (c, d)))
         remaining = np.delete(remaining, members)
     return lines
 
@@ -502,17 +516,15 @@ def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
     if len(dets) < params.min_line_modules:
         dropped["no_line"] = len(dets)
         return empty
-    groups = fit_lines(centres_u, params.ransac_residual * rep[1], fd, params.min_line_modules,
-                       params.max_line_angle_deg, params.ransac_trials, params.seed)
-    if not groups:
+    fits = _fit_lines_tls(centres_u, params.ransac_residual * rep[1], fd, params.min_line_modules,
+                          params.max_line_angle_deg, params.ransac_trials, params.seed)
+    if not fits:
         dropped["no_line"] = len(dets)
         return empty
+    groups = [g for g, _ in fits]
+    tls = [t for _, t in fits]  # (point, direction) of every line, fitted once
     # parallelism check against the dominant (most populated, length-weighted) direction
-    dirs = []
-    for g in groups:
-        _, d = _tls_line(centres_u[g], fd)
-        dirs.append(d)
-    dirs = np.array(dirs)
+    dirs = np.array([d for _, d in tls])
     wts = np.array([len(g) for g in groups], float)
     ang = np.arctan2(dirs[:, 1], dirs[:, 0])
     ref = float(np.arctan2((np.sin(ang) * wts).sum(), (np.cos(ang) * wts).sum()))
@@ -524,12 +536,12 @@ def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
     parallel = dev <= params.parallel_tol_deg
     dropped["not_parallel"] = int(sum(len(g) for g, p in zip(groups, parallel) if not p))
     groups = [g for g, p in zip(groups, parallel) if p]
+    tls = [t for t, p in zip(tls, parallel) if p]
     down = np.array([-np.sin(ref), np.cos(ref)])  # image normal pointing "down" for a rightward line
     if down[1] < 0:
         down = -down
     built = []
-    for g in groups:
-        c, d = _tls_line(centres_u[g], fd)
+    for g, (c, d) in zip(groups, tls):
         t = (centres_u[g] - c) @ d
         o = np.argsort(t)
         members = tuple(int(x) for x in np.asarray(g)[o])

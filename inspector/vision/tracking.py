@@ -181,8 +181,11 @@ class ModuleTracker:
             matched_det[di] = ids[ti]
         out: list[Track] = []
         new_tracks: dict[int, dict] = {}
-        for di, d in enumerate(detections):
-            pts = np.vstack([np.asarray(d.center_px, float)[None], np.asarray(d.corners_px, float).reshape(4, 2)])
+        # (N, 5, 2) feature points of every detection: centre, then the 4 corners
+        all_pts = np.concatenate([det_c.reshape(-1, 1, 2), np.array([d.corners_px for d in detections], float)
+                                  .reshape(-1, 4, 2)], axis=1) if len(detections) else np.zeros((0, 5, 2))
+        for di in range(len(detections)):
+            pts = all_pts[di]
             c = pts[0]
             if di in matched_det:
                 tid = matched_det[di]
