@@ -22,7 +22,8 @@ from inspector.frames import ThreadedSource
 from inspector.plant import LayoutSpec, generate_layout
 from inspector.thermal import celsius_from_dn, h20t_rig, h20t_thermal_640
 from inspector.types import Pose
-from inspector.vision.thermal_patches import ThermalPatcher, ThermalPatchParams, ThermalPatchStore
+from inspector.vision.thermal_patches import (ThermalPatcher, ThermalPatchParams, ThermalPatchStore,
+                                              patch_statistics)
 from tests.mission_helpers import missing_files, run_sim, short_mission
 
 
@@ -166,7 +167,8 @@ def test_short_thermal_mission_writes_radiometric_patches(tmp_path):
         tiff = cv2.imread(str(out / r["file"]), cv2.IMREAD_UNCHANGED)
         assert tiff is not None and tiff.dtype == np.uint16, r["file"]
         mean_c = float(r["mean_c"])
-        assert abs(float(celsius_from_dn(tiff).mean()) - mean_c) < 1.0  # the file holds the temperatures
+        # the file holds the temperatures the table was computed from
+        assert abs(patch_statistics(tiff, ThermalPatchParams().inset_frac).mean_c - mean_c) < 0.011
         if r["module_id"] in bad:
             continue
         # apparent temperature of healthy glass: eps T_s^4 + (1 - eps) T_sky^4, the sky between the zenith
