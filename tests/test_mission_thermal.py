@@ -128,6 +128,17 @@ def test_both_without_a_thermal_source_fails_before_flying(tmp_path):
     assert check_thermal_source(mr) is True
 
 
+def test_thermal_only_is_refused_rather_than_flown_on_rgb(tmp_path):
+    from inspector.config import load_mission
+    from inspector.mission.controller import MissionRun, check_thermal_source
+
+    cfg = load_mission(short_mission(tmp_path / "m", mission_extra='camera = "thermal"'))
+    mr = MissionRun(cfg, None, None, None, None, "edge", _FakeThermalSource(), tmp_path)
+    mr.thermal_rig, mr.thermal_cam = h20t_rig(), h20t_thermal_640()
+    with pytest.raises(ConfigError, match="mission.camera = 'thermal'.*use mission.camera = 'both'"):
+        check_thermal_source(mr)
+
+
 # --------------------------------------------------------------------------- flight
 
 

@@ -913,7 +913,13 @@ def check_thermal_source(mr: MissionRun) -> bool:
     with a cv2 camera: there is no thermal source for a real vehicle yet)."""
     from inspector.errors import ConfigError
 
-    if getattr(mr.cfg.mission, "camera", "rgb") != "both":
+    camera = getattr(mr.cfg.mission, "camera", "rgb")
+    if camera == "thermal":
+        # flying it on the RGB pipeline would silently be a different mission than the one asked for
+        raise ConfigError("mission.camera = 'thermal': localizing on the thermal frames needs thermal detector "
+                          "weights, which do not ship yet; use mission.camera = 'both' (localize on RGB, "
+                          "radiometric patches from the thermal camera). `inspector plan` plans 'thermal' missions.")
+    if camera != "both":
         return False
     if not getattr(mr.camera, "provides_thermal", False) or mr.thermal_rig is None or mr.thermal_cam is None:
         raise ConfigError(f"mission.camera = 'both': the camera source ({type(mr.camera).__name__}) delivers no "
