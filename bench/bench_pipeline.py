@@ -13,11 +13,22 @@ with the CV stages on a 2-core machine), else it is reported as ``{"available": 
 "reason": "no weights yet: ..."}``; and ``truth`` (the flight's truth quads as detections:
 the pipeline without the CNN), always.
 
-Reported per detector: median and p95 of every stage [ms, wall] and of the frame total, both
-wall-clock and CPU time (``time.process_time``: all threads of the process, so with 2
-onnxruntime threads CPU can exceed wall), the ratio of the medians to the 33.3 ms camera
-frame period, and the load average (the machine is shared). Targets (issue 6): U-Net path
-<= 20 ms median and <= 35 ms p95 (paper: 52 ms on a 4-core i7).
+Reported per detector: median and p95 of every stage [ms, wall] (the detector's own
+``pre``/``infer``/``post`` as ``det_pre`` ...) and of the frame total, both wall-clock and CPU
+time (``time.process_time``: all threads of the process, so with 2 onnxruntime threads CPU can
+exceed wall), the ratio of the medians to the 33.3 ms camera frame period, and the load
+average (the machine is shared). Targets (issue 6): U-Net path <= 20 ms median and <= 35 ms
+p95 (paper: 52 ms on a 4-core i7).
+
+Before/after in one run (the machine's load changes by the minute, so compare only numbers
+taken side by side)::
+
+    .venv/bin/python -m bench.bench_pipeline --frames 40 --compare a3561cc --reps 3
+
+renders the flight once, extracts the given git revision (``git archive``) into a temporary
+folder and alternates this tree and that one (each rep a fresh process, U-Net path),
+reporting per stage the median over every timed frame of all reps, and the ratio new / old.
+``--flight DIR`` reuses a rendered flight folder instead of rendering one.
 """
 
 from __future__ import annotations
@@ -88,6 +99,9 @@ def _replay(folder, detector: str, threads: int = 2, warmup: int = 3) -> dict:
                      if k.startswith("det_") and k != "det_total")
         det_ms = float(r.estimate.timings_ms.get("det_total", det_ms))
         stages.setdefault("detector", []).append(det_ms)
+        for k, v in r.estimate.timings_ms.items():
+            if k.startswith("det_") and k != "det_total":
+                stages.setdefault(k, []).append(float(v))
         for k, v in r.timings_ms.items():
             stages.setdefault(k, []).append(float(v))
         for k in ("pnp", "filter"):
@@ -122,10 +136,83 @@ def pipeline_1080p(frames: int = 40) -> dict:
     return res
 
 
+def _replay_in(tree: str, folder: str, detector: str = "unet") -> dict:
+    """This file's `_replay` on the inspector package of source tree `tree`, in a fresh process
+    (both sides of a comparison are timed by the same code)."""
+    import subprocess
+    import sys
+
+    code = ("import importlib.util, json, sys; sys.path.insert(0, sys.argv[1]); "
+            "spec = importlib.util.spec_from_file_location('bench_pipeline_any', sys.argv[4]); "
+            "b = importlib.util.module_from_spec(spec); spec.loader.exec_module(b); "
+            "r = b._replay(sys.argv[2], sys.argv[3]); print('@@' + json.dumps(r))")
+    out = subprocess.run([sys.executable, "-c", code, tree, folder, detector, os.path.abspath(__file__)],
+                         capture_output=True, text=True, check=True, cwd=tree)
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("@@")][-1]
+    return json.loads(line[2:])
+
+
+def compare(rev: str, frames: int = 40, reps: int = 3, flight: str | None = None, detector: str = "unet") -> dict:
+    """This tree against git revision `rev`, alternating, on the same flight (see the docstring).
+
+    Per stage: the median of the per-rep medians [ms wall] for "new" (this tree) and "old"
+    (`rev`), and new / old.
+    """
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    here = str(Path(__file__).resolve().parents[1])
+    with tempfile.TemporaryDirectory() as tmp:
+        old_tree = f"{tmp}/old"
+        os.makedirs(old_tree)
+        arch = subprocess.run(["git", "-C", here, "archive", rev], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", old_tree], input=arch, check=True)
+        for extra in ("weights",):  # untracked large files the old tree needs, if any
+            if not os.path.exists(f"{old_tree}/{extra}") and os.path.exists(f"{here}/{extra}"):
+                os.symlink(f"{here}/{extra}", f"{old_tree}/{extra}")
+        folder = flight or str(_flight(tmp, frames))
+        load0 = os.getloadavg()[0]
+        runs: dict[str, list[dict]] = {"new": [], "old": []}
+        for _ in range(reps):
+            runs["new"].append(_replay_in(here, folder, detector))
+            runs["old"].append(_replay_in(old_tree, folder, detector))
+        load1 = os.getloadavg()[0]
+    out: dict = {"rev": rev, "reps": reps, "frames": frames, "detector": detector,
+                 "load_avg_1min": [round(load0, 2), round(load1, 2)]}
+    for key in ("median_ms", "p95_ms"):
+        table: dict[str, dict] = {}
+        stage_names = list(runs["new"][0]["stages_wall"]) + ["total_wall", "total_cpu"]
+        for st in stage_names:
+            row = {}
+            for side in ("new", "old"):
+                vals = []
+                for r in runs[side]:
+                    v = r["stages_wall"].get(st) if st in r["stages_wall"] else r.get(st)
+                    if v is not None and v.get(key) is not None:
+                        vals.append(v[key])
+                row[side] = round(float(np.median(vals)), 3) if vals else None
+            if row["new"] is not None and row["old"]:
+                row["new_over_old"] = round(row["new"] / row["old"], 3)
+            table[st] = row
+        out["stages_" + key.replace("_ms", "") + "_ms"] = table
+    tot = out["stages_median_ms"]["total_wall"]
+    out["frame_period_ms"] = round(FRAME_PERIOD_MS, 2)
+    out["wall_median_over_frame_period"] = {k: round(tot[k] / FRAME_PERIOD_MS, 3) for k in ("new", "old")
+                                            if tot.get(k) is not None}
+    return out
+
+
 BENCHMARKS = {"pipeline_1080p": pipeline_1080p}
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--compare", metavar="REV", help="alternate this tree with git revision REV")
+    ap.add_argument("--reps", type=int, default=3, help="runs per tree with --compare")
+    ap.add_argument("--flight", help="rendered flight folder to reuse (with --compare)")
     a = ap.parse_args()
-    print(json.dumps(pipeline_1080p(a.frames), indent=2))
+    if a.compare:
+        print(json.dumps(compare(a.compare, a.frames, a.reps, a.flight), indent=2))
+    else:
+        print(json.dumps(pipeline_1080p(a.frames), indent=2))

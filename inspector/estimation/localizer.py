@@ -288,7 +288,11 @@ class Localizer:
             status = "none" if not st.initialised else ("predicted" if st.visual_lock else "gnss")
         te = time.perf_counter()
         timings["filter"] = (te - td) * 1e3 + (tb - ta) * 1e3
-        timings["total"] = (te - t0) * 1e3 + sum(v for k, v in timings.items() if k.startswith("det_"))
+        # + the detector's own total (its stages when it reports none): det_total is already the
+        # sum of det_pre/det_infer/det_post, which must not be counted a second time
+        det_stages = {k: v for k, v in timings.items() if k.startswith("det_")}
+        det_ms = det_stages.get("det_total", sum(det_stages.values()))
+        timings["total"] = (te - t0) * 1e3 + det_ms
         cov = None
         if st.covariance is not None and st.rotation_cov_rad2 is not None:
             cov = np.zeros((6, 6))
