@@ -179,7 +179,11 @@ def rects_from_mask(mask: np.ndarray, prob: np.ndarray | None = None, open_px: i
         m = cv2.dilate(cv2.erode(m, k), k)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
     if prob is not None and n > 1:
-        sums = np.bincount(labels.ravel(), weights=np.asarray(prob, np.float64).ravel(), minlength=n)
+        # per-component probability sums over the foreground pixels only: the same additions
+        # in the same (raster) order as over the whole grid, at ~half the cost
+        lab = labels.ravel()
+        fg = np.flatnonzero(lab)
+        sums = np.bincount(lab[fg], weights=np.asarray(prob, np.float64).ravel()[fg], minlength=n)
         scores = sums / np.maximum(stats[:, cv2.CC_STAT_AREA], 1)
     else:
         scores = np.ones(n)
