@@ -179,8 +179,9 @@ class Renderer:
         margin = 3
         self._ccx = -ux.min() + margin
         self._ccy = -uy.min() + margin
-        self._cw = int(np.ceil(ux.max() + self._ccx + margin)) + 1
-        self._ch = int(np.ceil(uy.max() + self._ccy + margin)) + 1
+        # even sizes: the half-resolution ground then upscales by exactly 2 (pixel-aligned blocks)
+        self._cw = (int(np.ceil(ux.max() + self._ccx + margin)) + 2) // 2 * 2
+        self._ch = (int(np.ceil(uy.max() + self._ccy + margin)) + 2) // 2 * 2
         self._kc = np.array([[cam.fx, 0.0, self._ccx], [0.0, cam.fy, self._ccy], [0.0, 0.0, 1.0]])
         mx = (ux + self._ccx).reshape(h, w).astype(np.float32)
         my = (uy + self._ccy).reshape(h, w).astype(np.float32)
@@ -190,6 +191,12 @@ class Renderer:
         self._gw, self._gh = (self._cw + 1) // 2, (self._ch + 1) // 2
         self._kg = np.array([[cam.fx / 2, 0.0, (self._ccx + 0.5) / 2 - 0.5],
                              [0.0, cam.fy / 2, (self._ccy + 0.5) / 2 - 0.5], [0.0, 0.0, 1.0]])
+        # per-frame work buffers (kept: no page faults, warm in the cache)
+        self._canvas = np.empty((self._ch, self._cw, 3), np.uint8)
+        self._half = np.empty((self._gh, self._gw, 3), np.uint8)
+        self._cover = np.empty((self._ch, self._cw), np.uint8)
+        self._shade = np.empty((self._gh, self._gw), np.uint8)
+        self._erode_kernel = np.ones((3, 3), np.uint8)
         # coarse grid whose resize (INTER_LINEAR, pixel-centre aligned) lands on half-canvas pixels
         nu, nv = (self._gw + 3) // 4, (self._gh + 3) // 4
         self._gu = ((np.arange(nu, dtype=np.float32) + 0.5) * (self._gw / nu) - 0.5)[None, :]
@@ -254,18 +261,26 @@ class Renderer:
             self._module_chunk[c.modules] = ci
 
     # ------------------------------------------------------------------ textures
+    def _tex_key(self, chunk: _Chunk, front: bool) -> tuple:
+        """Cache key of a chunk's texture (chunks with equal layout, type, variant and gain share it)."""
+        return (chunk.tex_key if front else ("back", round(chunk.length_m, 4), round(chunk.slope_m, 4),
+                                             round(chunk.gain_back, 3)))
+
+    def _base_texture(self, chunk: _Chunk, front: bool) -> np.ndarray:
+        """Full-resolution texture of a chunk (texel `_BASE_TEXEL_M`, centres on the edges)."""
+        if front:
+            seed = hash((self.world.appearance.texture_seed, chunk.tex_key[4])) & 0x7FFFFFFF
+            return tx.bench_texture(list(chunk.rects), chunk.length_m, chunk.slope_m, _BASE_TEXEL_M,
+                                    chunk.module_type, chunk.gain_front, seed)
+        return tx.back_texture(chunk.length_m, chunk.slope_m, _BASE_TEXEL_M, chunk.gain_back)
+
     def _texture(self, chunk: _Chunk, front: bool, level: int) -> tuple[np.ndarray, float, float, float, float]:
-        """Mip level of a chunk texture and its affine texel->plane map (a_s, b_s, a_t, b_t)."""
-        key = (chunk.tex_key if front else ("back", round(chunk.length_m, 4), round(chunk.slope_m, 4),
-                                            round(chunk.gain_back, 3)))
+        """Mip level of a chunk texture and its affine texel->plane map (a_s, b_s, a_t, b_t):
+        texel (x, y) sits at s = a_s x + b_s, t = a_t y + b_t (levels built on first use, cached)."""
+        key = self._tex_key(chunk, front)
         levels = self._tex_cache.get(key)
         if levels is None:
-            if front:
-                seed = hash((self.world.appearance.texture_seed, key[4])) & 0x7FFFFFFF
-                base = tx.bench_texture(list(chunk.rects), chunk.length_m, chunk.slope_m, _BASE_TEXEL_M,
-                                        chunk.module_type, chunk.gain_front, seed)
-            else:
-                base = tx.back_texture(chunk.length_m, chunk.slope_m, _BASE_TEXEL_M, chunk.gain_back)
+            base = self._base_texture(chunk, front)
             levels = [(base, chunk.length_m / (base.shape[1] - 1), 0.0, chunk.slope_m / (base.shape[0] - 1), 0.0)]
             self._tex_cache[key] = levels
         while len(levels) <= level:
@@ -321,7 +336,54 @@ class Renderer:
         return mask
 
     # ------------------------------------------------------------------ drawing
-    def _draw_ground(self, pose: Pose, canvas: np.ndarray) -> None:
+    def _ground_blocks(self, order: list[int], quads_px: np.ndarray) -> tuple[list, list]:
+        """Where the ground must be computed: the parts not hidden under the benches.
+
+        A canvas pixel outside every drawn bench quad (the same rasterised outline
+        `_draw_benches` copies in under) shows the ground; its 2x upscale reads two half-canvas
+        columns and rows around it. Per band of `_REMAP_BAND_ROWS` half rows this returns the
+        runs of half-canvas columns those pixels need, for the upscale (`up`) and, grown by one
+        pixel and by the neighbouring bands' needs, for the half-resolution lookup (`half`).
+
+        Returns
+        -------
+        up, half : per band, a list of (x0, x1) half-canvas column runs (exclusive ends)
+        """
+        gw, gh, band = self._gw, self._gh, _REMAP_BAND_ROWS
+        n_bands = (gh + band - 1) // band
+        full = [(0, gw)]
+        if not order:
+            return [full] * n_bands, [full] * n_bands
+        cover = self._cover
+        cover.fill(0)
+        for ci in order:
+            cv2.fillConvexPoly(cover, np.round(quads_px[ci] * 16).astype(np.int32), 255, lineType=cv2.LINE_8,
+                               shift=4)
+        # shrink by a pixel: `_draw_benches` rasterises each quad in its own (canvas-clipped) box,
+        # which can differ from this whole-canvas fill by a pixel along clipped edges
+        cover = cv2.erode(cover, self._erode_kernel)  # (the unshrunk union serves the glare)
+        # per band of 2 * band canvas rows and per canvas column: 255 only when no ground pixel
+        # (INTER_AREA over whole blocks averages, so any ground pixel pulls the mean below 255)
+        nb_full = self._ch // (2 * band)
+        col_min = np.empty((n_bands, self._cw), np.uint8)
+        col_min[:nb_full] = cv2.resize(cover[:nb_full * 2 * band], (self._cw, nb_full), interpolation=cv2.INTER_AREA)
+        if nb_full < n_bands:
+            col_min[nb_full:] = cv2.reduce(cover[nb_full * 2 * band:], 0, cv2.REDUCE_MIN)
+        ground_col = col_min < 255  # (n_bands, cw)
+        # half column h is read by canvas columns 2h - 1 .. 2h + 2
+        need = np.zeros((n_bands + 2, gw + 2), bool)  # one empty band above/below, one empty column each side
+        nk = need[1:-1, 1:-1]
+        nk[:] = ground_col[:, 0::2] | ground_col[:, 1::2]
+        nk[:, 1:] |= ground_col[:, 1:-1:2]
+        nk[:, :-1] |= ground_col[:, 2::2]
+        # the lookup of a band serves the upscale of its neighbours' edge rows and one column either side
+        hn = need[:-2] | need[1:-1] | need[2:]
+        hn = hn[:, :-2] | hn[:, 1:-1] | hn[:, 2:]
+        return _runs_2d(nk), _runs_2d(hn)
+
+    def _draw_ground(self, pose: Pose, canvas: np.ndarray, order: list[int] | None = None,
+                     quads_px: np.ndarray | None = None) -> None:
+        """Ground (and sky) into `canvas`; with the bench quads, only where the benches leave it visible."""
         app, light = self.world.appearance, self.world.lighting
         r_cw = pose.r_cam_from_world
         c = pose.position_m
@@ -352,13 +414,29 @@ class Renderer:
         th, tw = tex.shape[:2]
         mx = cv2.resize(mxc, size, interpolation=cv2.INTER_LINEAR)
         my = cv2.resize(myc, size, interpolation=cv2.INTER_LINEAR)
+        # wrapped into the tile; float maps (fixed-point ones, `cv2.convertMaps`, would be ~2 ms
+        # faster but shift ground pixels by 1 DN, which moves the edge method's ppb corner error
+        # across its test bound)
         _wrap_inplace(mx, tw)
         _wrap_inplace(my, th)
-        half = remap_banded(self._ground_padded[level], mx, my, cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
+        if order is None:
+            n_bands = (self._gh + _REMAP_BAND_ROWS - 1) // _REMAP_BAND_ROWS
+            up_runs = half_runs = [[(0, self._gw)]] * n_bands
+        else:
+            up_runs, half_runs = self._ground_blocks(order, quads_px)
+        half = self._half
+        src = self._ground_padded[level]
+        band = _REMAP_BAND_ROWS
+        for k, runs in enumerate(half_runs):
+            y0, y1 = k * band, min((k + 1) * band, self._gh)
+            for x0, x1 in runs:
+                cv2.remap(src, mx[y0:y1, x0:x1], my[y0:y1, x0:x1], cv2.INTER_LINEAR, dst=half[y0:y1, x0:x1],
+                          borderMode=cv2.BORDER_REPLICATE)
         # shadows of the benches on the ground (projected along the sun)
         s = light.sun
         if s[2] > 0.02 and self._shadow_factor < 0.999:
-            shade = np.full((self._gh, self._gw, 3), 255, np.uint8)
+            shade = self._shade
+            shade.fill(255)
             corners = self._chunk_corners.reshape(-1, 3)
             shadow = corners - s[None, :] * ((corners[:, 2] - g) / s[2])[:, None]
             pc = (shadow - c) @ pose.r_world_from_cam
@@ -366,17 +444,25 @@ class Renderer:
             u = (self._kg[0, 0] * pc[:, 0] / np.maximum(pc[:, 2], 1e-6) + self._kg[0, 2]).reshape(-1, 4)
             v = (self._kg[1, 1] * pc[:, 1] / np.maximum(pc[:, 2], 1e-6) + self._kg[1, 2]).reshape(-1, 4)
             val = int(round(255 * self._shadow_factor))
-            drew = False
-            for i in np.flatnonzero((z > _NEAR_M).all(axis=1)):
-                q = np.stack([u[i], v[i]], axis=1)
-                if q[:, 0].max() < 0 or q[:, 0].min() > self._gw or q[:, 1].max() < 0 or q[:, 1].min() > self._gh:
-                    continue
-                cv2.fillConvexPoly(shade, np.round(q * 16).astype(np.int32), (val, val, val), cv2.LINE_AA, shift=4)
-                drew = True
-            if drew:
+            ok = ((z > _NEAR_M).all(axis=1) & (u.max(axis=1) >= 0) & (u.min(axis=1) <= self._gw)
+                  & (v.max(axis=1) >= 0) & (v.min(axis=1) <= self._gh))
+            polys = np.round(np.stack([u[ok], v[ok]], axis=2) * 16).astype(np.int32)  # (K, 4, 2)
+            for poly in polys:
+                cv2.fillConvexPoly(shade, poly, val, cv2.LINE_AA, shift=4)
+            if len(polys):  # one channel drawn and blurred, the same factor on all three
                 shade = cv2.blur(shade, (3, 3))
-                half = cv2.multiply(half, shade, scale=1.0 / 255.0)
-        cv2.resize(half, (self._cw, self._ch), dst=canvas, interpolation=cv2.INTER_LINEAR)
+                cv2.multiply(half, cv2.merge([shade, shade, shade]), dst=half, scale=1.0 / 255.0)
+        # 2x upscale (INTER_LINEAR, pixel-centre aligned) block by block: a block of half-canvas
+        # pixels [x0 - 1, x1 + 1) gives exactly the canvas pixels [2 x0, 2 x1) of the full resize
+        gw, gh = self._gw, self._gh
+        for k, runs in enumerate(up_runs):
+            y0, y1 = k * band, min((k + 1) * band, gh)
+            sy0, sy1 = max(y0 - 1, 0), min(y1 + 1, gh)
+            for x0, x1 in runs:
+                sx0, sx1 = max(x0 - 1, 0), min(x1 + 1, gw)
+                blk = cv2.resize(half[sy0:sy1, sx0:sx1], (2 * (sx1 - sx0), 2 * (sy1 - sy0)),
+                                 interpolation=cv2.INTER_LINEAR)
+                canvas[2 * y0:2 * y1, 2 * x0:2 * x1] = blk[2 * (y0 - sy0):2 * (y1 - sy0), 2 * (x0 - sx0):2 * (x1 - sx0)]
         # sky above (and haze near) the horizon: pixels whose ray does not go down enough
         up_c = r_cw @ np.array([0.0, 0.0, 1.0])
         eps = height / 1500.0
@@ -411,7 +497,8 @@ class Renderer:
             h = self._kc @ m
             # warp with a replicated border (OpenCV's fast path; BORDER_TRANSPARENT is several
             # times slower) only in bands clipped to the quad, then copy in under the quad's
-            # rasterised outline (the same outline `_bench_mask` fills)
+            # rasterised outline (the same outline `_bench_mask` fills; rasterised over the whole
+            # box: a polygon clipped to each band would rasterise a few edge pixels differently)
             tile = np.empty((y1 - y0, x1 - x0) + canvas.shape[2:], canvas.dtype)
             for bx0, by0, bx1, by1 in quad_bands(q, x0, y0, x1, y1, _BENCH_BAND_PX, 2.0):
                 hb = h.copy()
@@ -425,9 +512,10 @@ class Renderer:
             cv2.copyTo(tile, mask, canvas[y0:y1, x0:x1])
 
     def _draw_glare(self, pose: Pose, canvas: np.ndarray, bench_mask: np.ndarray | None, strength: float,
-                    order: list[int] | None = None, quads_px: np.ndarray | None = None) -> None:
-        """Add the sun glare on module pixels (`bench_mask`, or rasterised from `order` /
-        `quads_px` inside the glare's box only when None)."""
+                    order: list[int] | None = None, quads_px: np.ndarray | None = None,
+                    cover: np.ndarray | None = None) -> None:
+        """Add the sun glare on module pixels: `cover` (uint8, 255 on the drawn bench quads) or
+        `bench_mask`, or rasterised from `order` / `quads_px` inside the glare's box when both are None."""
         light = self.world.lighting
         if strength <= 0 or light.sun[2] <= 0:
             return
@@ -454,9 +542,12 @@ class Renderer:
         ang2 = 2.0 * (1.0 - np.clip(cosang, -1, 1))  # ~ angle^2 for small angles
         blob = strength * (np.exp(-ang2 / (2 * sig * sig)) + 0.3 * np.exp(-ang2 / (2 * (3 * sig) ** 2)))
         blob = cv2.resize(np.clip(blob, 0, 255).astype(np.uint8), (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
-        roi_mask = (bench_mask[y0:y1, x0:x1] if bench_mask is not None
-                    else self._bench_mask(pose, order, quads_px, (x0, y0, x1, y1)))
-        on_modules = (roi_mask > 0).astype(np.uint8)
+        if cover is not None:  # the union of the drawn quads (255), rasterised for the ground this frame
+            on_modules = cover[y0:y1, x0:x1]
+        else:
+            roi_mask = (bench_mask[y0:y1, x0:x1] if bench_mask is not None
+                        else self._bench_mask(pose, order, quads_px, (x0, y0, x1, y1)))
+            on_modules = (roi_mask > 0).astype(np.uint8)
         roi = canvas[y0:y1, x0:x1]
         cv2.add(roi, cv2.merge([blob, blob, blob]), dst=roi, mask=on_modules)
 
@@ -499,19 +590,20 @@ class Renderer:
     def _render(self, pose, t_s, exposure, motion_blur_px, noise, glare, truth):
         if not (exposure > 0):
             raise ValueError(f"exposure = {exposure} must be > 0")
-        canvas = np.empty((self._ch, self._cw, 3), np.uint8)
-        self._draw_ground(pose, canvas)
+        canvas = self._canvas
         order, quads = self._visible_chunks(pose)
+        self._draw_ground(pose, canvas, order, quads)
         self._draw_benches(pose, canvas, order, quads)
         bench_mask = self._bench_mask(pose, order, quads) if truth else None
         if glare:
-            self._draw_glare(pose, canvas, bench_mask, self.world.lighting.glare_strength, order, quads)
+            self._draw_glare(pose, canvas, bench_mask, self.world.lighting.glare_strength, order, quads,
+                             cover=self._cover if order else None)
         img = remap_banded(canvas, self._map1, self._map2, cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
         bx, by = float(motion_blur_px[0]), float(motion_blur_px[1])
         if np.hypot(bx, by) >= 1.0:
             img = cv2.filter2D(img, -1, _line_kernel(bx, by), borderType=cv2.BORDER_REFLECT)
         gain = exposure * self.world.lighting.exposure
-        img = cv2.multiply(img, self._vignette, scale=gain / 255.0)
+        cv2.multiply(img, self._vignette, dst=img, scale=gain / 255.0)
         if noise and self._noise_sigma > 0:
             rng = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0xFFFFFFFFFFFF])
             ox, oy = rng.integers(0, _NOISE_PAD, 2)
@@ -574,6 +666,24 @@ class Renderer:
             rows = cv2.remap(row_c, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return RenderTruth(vis_idx, tuple(plant.ids[i] for i in vis_idx), corners_px, tuple(gaps), inst, rows)
 
+
+def _runs_2d(flags: np.ndarray, min_gap: int = 8) -> list[list[tuple[int, int]]]:
+    """Per row of a 2-D bool array, the (start, end) runs of True (exclusive ends), merging runs
+    separated by fewer than `min_gap` False."""
+    n, w = flags.shape
+    pad = np.zeros((n, w + 2), np.int8)
+    pad[:, 1:-1] = flags
+    d = np.diff(pad, axis=1)
+    rs, cs = np.nonzero(d == 1)
+    _, ce = np.nonzero(d == -1)  # same row order, one end per start
+    out: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for r, a, b in zip(rs.tolist(), cs.tolist(), ce.tolist()):
+        row = out[r]
+        if row and a - row[-1][1] < min_gap:
+            row[-1] = (row[-1][0], b)
+        else:
+            row.append((a, b))
+    return out
 
 def _wrap_inplace(a: np.ndarray, period: int) -> None:
     """a <- a mod period for a float32 array, in place (a - floor(a / period) * period)."""

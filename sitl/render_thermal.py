@@ -109,21 +109,14 @@ class ThermalRenderer(Renderer):
             out[ch.modules] = ch.serial
         return out
 
-    # ------------------------------------------------------------------ textures (parent's mip logic)
-    def _texture(self, chunk, front: bool, level: int):
-        key = (chunk.tex_key if front else ("back", round(chunk.length_m, 4), round(chunk.slope_m, 4),
-                                            round(chunk.gain_back, 3)))
-        if key not in self._tex_cache:
-            cond = self.tworld.cond
-            if front:
-                seed = hash((self.world.appearance.texture_seed, "thermal", key[4])) & 0x7FFFFFFF
-                base = thermal_bench_texture(list(chunk.rects), chunk.length_m, chunk.slope_m, _BASE_TEXEL_M,
-                                             chunk.module_type, cond, seed)
-            else:
-                base = thermal_back_texture(chunk.length_m, chunk.slope_m, _BASE_TEXEL_M, cond)
-            self._tex_cache[key] = [(base, chunk.length_m / (base.shape[1] - 1), 0.0,
-                                     chunk.slope_m / (base.shape[0] - 1), 0.0)]
-        return super()._texture(chunk, front, level)
+    # ------------------------------------------------------------------ textures (parent's rip-map logic)
+    def _base_texture(self, chunk, front: bool) -> np.ndarray:
+        cond = self.tworld.cond
+        if front:
+            seed = hash((self.world.appearance.texture_seed, "thermal", chunk.tex_key[4])) & 0x7FFFFFFF
+            return thermal_bench_texture(list(chunk.rects), chunk.length_m, chunk.slope_m, _BASE_TEXEL_M,
+                                         chunk.module_type, cond, seed)
+        return thermal_back_texture(chunk.length_m, chunk.slope_m, _BASE_TEXEL_M, cond)
 
     # ------------------------------------------------------------------ drawing
     def _ground_k(self, pose: Pose) -> np.ndarray:
