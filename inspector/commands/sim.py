@@ -35,6 +35,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(see sitl/compose.py)")
     parser.add_argument("--detector", choices=("unet", "yolo", "edge"),
                         help="detector (default: the mission's detector.method)")
+    parser.add_argument("--modules", type=Path, default=None, metavar="FILE",
+                        help="targeted re-inspection of these modules (ids / GeoJSON / CSV / run folder, as "
+                             "`inspector plan --modules`): planned by the same planner and flown, close-ups included")
+    parser.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
+                        help="with --modules: keep only features/rows with this property (repeatable)")
+    parser.add_argument("--closeup-gsd", type=float, default=None, metavar="MM_PX",
+                        help="with --modules: close-up GSD target (default 5 mm/px)")
+    parser.add_argument("--pass-standoff", type=float, default=None, metavar="M",
+                        help="with --modules: standoff of the segments' pass, 0 = the mission's (default 15 m)")
     parser.add_argument("--no-frames", action="store_true", help="do not record the processed frames (flight/frames)")
 
 
@@ -61,12 +70,38 @@ def preflight(args: argparse.Namespace):
         raise PlanningError(plan.refusal_message())
     if not plan.rows:
         raise PlanningError(f"{args.mission}: the plan has no rows to fly")
+    rplan = None
+    if getattr(args, "modules", None) is not None:
+        rplan = reinspection_plan(args, cfg, model)
+        plan = rplan.plan
     detector, method, note = mission_detector(cfg, args.detector, cam, model)
     if note:
         log.warning(note)
     home_model = np.asarray(plan.home_m, float)
     home_true = world.offset.r_model_from_true.T @ (home_model - world.offset.t_model_from_true_m)
-    return cfg, world, model, cam, plan, method, detector, faults, home_true, note
+    return cfg, world, model, cam, plan, method, detector, faults, home_true, note, rplan
+
+
+def reinspection_plan(args: argparse.Namespace, cfg, model):
+    """The re-inspection of `args.modules` over the model plant, planned as `inspector plan --modules`
+    plans it; PlanningError when a row or a close-up cannot be planned."""
+    from dataclasses import replace
+
+    from inspector.errors import PlanningError
+    from inspector.mission.reinspection import ReinspectionParams, read_targets, reinspection_planner_from_mission
+
+    rparams = ReinspectionParams()
+    if args.closeup_gsd is not None:
+        rparams = replace(rparams, closeup_gsd_mm_px=float(args.closeup_gsd))
+    if args.pass_standoff is not None:
+        rparams = replace(rparams, pass_standoff_m=float(args.pass_standoff))
+    planner = reinspection_planner_from_mission(cfg, rparams, plant=model)
+    rplan = planner.plan(read_targets(args.modules, model, tuple(args.where)), cfg.mission.time)
+    if not rplan.plan.ok:
+        raise PlanningError(rplan.plan.refusal_message())
+    if rplan.refusals:
+        raise PlanningError("close-ups refused for " + "; ".join(f"{r.module_id}: {r.reason}" for r in rplan.refusals))
+    return rplan
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     from inspector.runfolder import new_run_dir
     from sitl.compose import SimSession
 
-    cfg, world, model, cam, plan, method, detector, faults, home_true, note = preflight(args)
+    cfg, world, model, cam, plan, method, detector, faults, home_true, note, rplan = preflight(args)
     run_dir = new_run_dir(cfg.output.runs_dir, cfg.name, args.out)
     (run_dir / "truth").mkdir(exist_ok=True)
     world.save_offset(run_dir / "truth" / "offset.json")
@@ -119,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
         mr = MissionRun(cfg, model, plan, cam, detector, method, session.camera, run_dir, headless=args.headless,
                         truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
                         faults=[f.spec for f in faults], notes=[note] if note else [],
-                        thermal_rig=session.rig, thermal_cam=session.thermal_cam)
+                        thermal_rig=session.rig, thermal_cam=session.thermal_cam, reinspection=rplan)
         try:
             result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
         except KeyboardInterrupt:
@@ -132,6 +167,10 @@ def run(args: argparse.Namespace) -> int:
     tot = s["modules_total"]
     if "modules_with_verified_patch" in s and tot:
         s["coverage_verified"] = round(s["modules_with_verified_patch"] / tot, 4)
+    if rplan is not None:
+        s["reinspection"] = reinspection_truth(run_dir, s["reinspection"], cfg, model)
+        ri = s["reinspection"]
+        s["success"] = bool(s["success"] and ri["closeups_verified"] == ri["closeups_planned"])
     write_summary(run_dir, s)
     log.info("outcome %s | landed %s | coverage %.1f%% (%d/%d) | standoff RMS %s m | view p95 %s deg | "
              "setpoints %s Hz, p99 gap %s s", s["outcome"], s["landed"], 100 * s["coverage"],
@@ -141,5 +180,36 @@ def run(args: argparse.Namespace) -> int:
         log.info("thermal: %d/%d modules with a radiometric patch (%.1f%%); hottest %s", s["thermal_modules_with_patch"],
                  s["modules_total"], 100 * s["thermal_coverage"],
                  ", ".join(f"{r['module_id']} {r['delta_max_k']:+.1f} K" for r in s["thermal_top5"][:3]))
+    if rplan is not None:
+        ri = s["reinspection"]
+        log.info("re-inspection: %d/%d close-ups saved, %d verified by the truth; flown %.0f m (plan %.0f m, "
+                 "full-row mission plan %.0f m)", ri["closeups_saved"], ri["closeups_planned"],
+                 ri["closeups_verified"], ri["flown_distance_m"], ri["plan_distance_m"],
+                 ri["full_row_plan_distance_m"])
     print(f"run folder: {run_dir}")
     return 0 if s["success"] else 1
+
+
+def reinspection_truth(run_dir: Path, ri: dict, cfg, model) -> dict:
+    """The summary's re-inspection fields with the sim truth: per close-up saved / GSD / view angle /
+    id verified, the flown distance (telemetry) and the full-row mission's planned distance."""
+    import csv
+
+    from inspector.mission.planner import planner_from_mission
+    from inspector.mission.reinspect_flight import closeup_truth, flown_distance_m
+
+    ok = closeup_truth(run_dir)
+    rows = []
+    with open(run_dir / "closeups.csv") as fh:
+        for r in csv.DictReader(fh):
+            rows.append({"module_id": r["module_id"], "state": r["state"], "saved": r["saved"] == "True",
+                         "gsd_mm_px": float(r["gsd_mm_px"]), "view_angle_deg": float(r["view_angle_deg"]),
+                         "verified": bool(ok.get(r["module_id"], False))})
+    full = planner_from_mission(cfg, model).plan(cfg.mission.time)
+    out = dict(ri)
+    out["closeups"] = rows
+    out["closeups_verified"] = sum(r["verified"] for r in rows)
+    out["closeups_wrong"] = sum(r["saved"] and not r["verified"] for r in rows)
+    out["flown_distance_m"] = round(flown_distance_m(run_dir), 1)
+    out["full_row_plan_distance_m"] = round(full.total_distance_m, 1)
+    return out

@@ -218,6 +218,8 @@ class MissionController:
         self._jump_flag = False
         pipeline.max_offset_m = params.max_offset_m
         pipeline.tel_history = self.tel_hist
+        # a re-inspection plan (inspector.mission.reinspect_flight.ReinspectionFlight) flies the rows as its segments
+        self.reinspection = None
 
     # ------------------------------------------------------------------ helpers
     def now(self) -> float:
@@ -651,6 +653,8 @@ class MissionController:
         return "completed" if sh.abort is None else f"{sh.abort}: {sh.abort_reason}"
 
     async def _fly_row(self, rp: RowPlan) -> bool:
+        if self.reinspection is not None:
+            return await self.reinspection.fly_row(self, rp)
         sh, v = self.sh, self.vehicle
         sh.row = rp.row
         self._row_metrics = RowGeometryMetrics(self.plant, rp)
@@ -905,6 +909,7 @@ class MissionRun:
     notes: list = field(default_factory=list)  # preflight notes (detector fallback) for events.log/summary
     thermal_rig: object = None  # inspector.thermal.ThermalRig (mission.camera = "both")
     thermal_cam: object = None  # thermal CameraModel (mission.camera = "both")
+    reinspection: object = None  # inspector.mission.reinspection.ReinspectionPlan: fly it instead of whole rows
 
 
 def check_thermal_source(mr: MissionRun) -> bool:
@@ -986,6 +991,10 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
     ctl = MissionController(mr.cfg, mr.plant, mr.plan, pipeline, mr.camera, run, flight, mr.params, mr.headless,
                             mr.truth_probe, mr.on_phase)
     mr.controller = ctl
+    if mr.reinspection is not None:
+        from inspector.mission.reinspect_flight import ReinspectionFlight
+
+        ctl.reinspection = ReinspectionFlight(mr.reinspection, mr.plant, mr.run_dir)
     for n in mr.notes:
         ctl.event(f"preflight: {n}", logging.WARNING)
     result = None
@@ -1008,6 +1017,8 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
                                pipeline.n_frames)
     finally:
         ids = [mr.plant.ids[i] for rp in mr.plan.rows for i in mr.plant.row_modules(rp.row)]
+        if ctl.reinspection is not None:  # coverage of a re-inspection: its listed modules
+            ids = list(mr.reinspection.targets)
         cov = store.write_coverage(mr.plant, ids)
         store.close()
         if flight is not None:
@@ -1022,6 +1033,8 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
             from inspector.mission.report import thermal_summary
 
             extra = thermal_summary(thermal.store.close(), ids, thermal)
+        if ctl.reinspection is not None:
+            extra = {**(extra or {}), **ctl.reinspection.finish()}
         summary = build_summary(result, len(ids), done, mr.cfg.mission.coverage_threshold, mr.faults,
                                 mr.detector_name, extra)
         if mr.notes:

@@ -200,6 +200,7 @@ class FrameResult:
     plausible: bool = False  # set by the controller: the implied vision offset is within its bound
     note: str = ""  # a pipeline event worth logging (re-anchoring), "" otherwise
     thermal_written: int = 0  # radiometric patches that became their module's best in this frame
+    gaps: tuple = ()  # (bench_a, bench_b) of the labelled bench gaps the association reported in view
 
 
 class FramePipeline:
@@ -247,6 +248,9 @@ class FramePipeline:
         self._anchored = False  # the association had ids in this row (an anchor was seen)
         self._ref: tuple[float, Pose] | None = None  # (t_s, filtered pose) of the last accepted PnP frame
         self._last_t_s: float | None = None
+        # optional replacement of `process` (frame, tel, save_patches) -> FrameResult; the re-inspection
+        # close-ups install one (inspector.mission.reinspect_flight.CloseupFrames), None: the normal chain
+        self.frame_hook = None
 
     def start_row(self, rp: RowPlan, init: str = "any") -> None:
         """New associator and filter for the row (the association is per row)."""
@@ -302,6 +306,8 @@ class FramePipeline:
 
     def process(self, frame, tel: TelemetrySample | None, save_patches: bool) -> FrameResult:
         """Run the whole per-frame chain on one Frame (inspector.frames.Frame)."""
+        if self.frame_hook is not None:
+            return self.frame_hook(frame, tel, save_patches)
         t0 = time.perf_counter()
         img = frame.image
         dets: Detections = self.detector.detect(img)
@@ -419,7 +425,8 @@ class FramePipeline:
         t2 = time.perf_counter()
         return FrameResult(frame.index, frame.t_s, est, len(dets.modules), n_assoc, bench_end,
                            a.status if a is not None else "none", written, cam_vehicle,
-                           (t1 - t0) * 1e3, (t2 - t0) * 1e3, note=note, thermal_written=thermal_written)
+                           (t1 - t0) * 1e3, (t2 - t0) * 1e3, note=note, thermal_written=thermal_written,
+                           gaps=tuple((g.bench_a, g.bench_b) for g in a.anchors.gaps) if a is not None else ())
 
 
 def seed_association_from_pose(associator: Associator, association, pose: Pose, max_frac: float = 0.3,

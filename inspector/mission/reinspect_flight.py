@@ -1,0 +1,502 @@
+"""Flying a targeted re-inspection plan (docs/reinspection.md, "For the mission controller").
+
+`ReinspectionFlight` is installed on the `MissionController` (``ctl.reinspection``) by
+`execute` when the run has a `ReinspectionPlan`; the controller's `_fly_row` then hands every
+`RowPlan` of the plan (one per segment, same index and flight order) to `fly_row`:
+
+1. GNSS transit to the segment's anchor view point (climb first, as for a row);
+2. association started with the planner's anchor (`segment_association_params`: init "gap" for a
+   bench gap, "end" for a bench end) and the anchor confirmed visually (`SegmentAnchorConfirmation`:
+   the labelled gap ``(bench_a, bench_b) == segment.anchor_benches`` -- or the bench end -- with an
+   accepted, plausible PnP pose in N of 2N frames; the same bounded search along the row as a row);
+3. the legs of `segment_legs`, in order:
+   - pass legs (on the pass line) flown like a row: RowFollower, vision closed loop, patches on;
+   - dive legs (to, between and back from the close-ups) flown as a relative move from the last
+     verified pass pose: the target is the model-frame viewpoint shifted by the vision offset, which
+     is frozen because the association is frozen during the dive (`CloseupFrames` replaces the
+     per-frame chain: detector only, no association, no PnP, no offset update). At close range the
+     association is not reliable (docs/reinspection.md), so it is not asked;
+   - at a `Hold`: hover at the viewpoint with the close-up's yaw and gimbal pitch; `CloseupFrames`
+     cuts the patch of the plan's module id from every frame, with the held pose (GNSS camera
+     position + frozen vision offset, gimbal attitude) choosing the detection under the projected
+     module, through the normal `module_patch` + `PatchStore.offer` path; saved patches go to
+     `CloseupHold.offer` until it is "done" or "timeout" (bounded);
+   - back on the pass the association re-acquires itself: the frame gap of the dive makes the
+     pipeline drop its tracks and seed a fresh associator from the dead-reckoned pose.
+4. `finish` writes closeups.csv and returns the summary fields; `closeup_truth` (sim only) checks each
+   close-up patch against the flight folder's truth.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from inspector.camera import project_points
+from inspector.errors import InspectorError, VehicleError
+from inspector.estimation.localizer import PoseEstimate
+from inspector.mission.guidance import RowFollower, RowTrack
+from inspector.mission.inspection import AnchorConfirmation, FrameResult, RowGeometryMetrics
+from inspector.mission.reinspection import (CloseupHold, CloseupPlan, Hold, ReinspectionPlan, SegmentPlan,
+                                            segment_association_params, segment_legs, write_reinspection)
+from inspector.types import Detections, Pose
+from inspector.vision.patches import module_patch
+
+log = logging.getLogger("inspector.mission")
+
+CLOSEUP_FIELDS = ("module_id", "segment", "order", "state", "saved", "frame", "hold_s", "gsd_mm_px",
+                  "gsd_target_mm_px", "view_angle_deg", "distance_m", "planned_gsd_mm_px", "reason")
+
+
+class SegmentAnchorConfirmation(AnchorConfirmation):
+    """The segment's planned anchor seen, associated and localized in N of the last 2N frames.
+
+    For a "bench_gap" segment a frame counts when the association reports the labelled gap with
+    ``(bench_a, bench_b) == anchor_benches`` (`FrameResult.gaps`), the localizer accepted a PnP
+    pose and it agrees with GNSS (`plausible`); for a "bench_end" segment the bench end, as
+    `AnchorConfirmation`.
+    """
+
+    def __init__(self, frames_needed: int, anchor_type: str, anchor_benches: tuple[int, int],
+                 window: int | None = None) -> None:
+        super().__init__(frames_needed, window)
+        if anchor_type not in ("bench_gap", "bench_end"):
+            raise InspectorError(f"segment anchor_type {anchor_type!r} is not 'bench_gap' or 'bench_end'")
+        self.anchor_type = anchor_type
+        self.anchor_benches = (int(anchor_benches[0]), int(anchor_benches[1]))
+
+    def update(self, r: FrameResult) -> bool:
+        if self.anchor_type == "bench_end":
+            return super().update(r)
+        self.n_seen += 1
+        seen = any((a, b) == self.anchor_benches for a, b in r.gaps)
+        ok = bool(seen and r.estimate.status == "pnp" and r.plausible)
+        self._recent = (self._recent + [ok])[-self.window:]
+        return self.confirmed
+
+
+@dataclass(frozen=True, slots=True)
+class CloseupRecord:
+    """Outcome of one close-up hold.
+
+    state : "done", "timeout" or "skipped" (the flight ended before it); saved : a patch met the request
+    frame : frame of the patch that completed the hold (-1 if none); hold_s : time held [s]
+    gsd_mm_px, view_angle_deg, distance_m : of that patch (else of the best valid one, nan if none)
+    """
+
+    module_id: str
+    segment: int
+    order: int
+    state: str
+    saved: bool
+    frame: int
+    hold_s: float
+    gsd_mm_px: float
+    gsd_target_mm_px: float
+    view_angle_deg: float
+    distance_m: float
+    planned_gsd_mm_px: float
+    reason: str
+
+
+class CloseupFrames:
+    """The per-frame chain during the dives and close-up holds (`FramePipeline.frame_hook`).
+
+    Detector only: the association and the localizer's filter are frozen (the frames do not reach
+    them), so the vision offset is frozen too. The held pose is odometry from the last verified pass
+    pose (the pipeline's last accepted PnP pose, moved by the telemetry velocity integrated frame to
+    frame: a relative move, immune to the GNSS position's drift), with the gimbal attitude; without a
+    verified pose or velocities it is the GNSS camera position + the frozen vision offset. During a
+    hold (``hold`` set and past its settling time) the module of the plan is cut from the frame: the
+    held pose projects the module; the detection whose
+    centre is nearest to the projection (within `match_frac` of the projected module size) gives the
+    corners; `module_patch` + `PatchStore.offer` store it under the plan's module id, and every saved
+    patch goes to `CloseupHold.offer`. detections.jsonl and poses.csv (the held pose as "kalman")
+    get their lines, the flight folder its frame and truth, as in `FramePipeline.process`.
+    """
+
+    def __init__(self, pipeline, offset_m: np.ndarray, match_frac: float = 0.5) -> None:
+        self.pipe = pipeline
+        self.offset_m = np.asarray(offset_m, float).reshape(3)
+        self.match_frac = float(match_frac)
+        self.hold: CloseupHold | None = None
+        self.t0_mono = 0.0  # monotonic clock of the frame time base (FrameResult.t_s) at hold start
+        self.best: tuple | None = None  # (frame, quality) of the patch that completed the hold
+        self.best_valid: tuple | None = None  # (frame, quality) of the best valid patch seen
+        ref = getattr(pipeline, "_ref", None)  # (t_s, pose) of the last accepted PnP frame
+        self._odo: tuple[float, np.ndarray] | None = (ref[0], np.asarray(ref[1].position_m, float)) if ref else None
+        self.source = "odometry" if self._odo is not None else "gnss+offset"
+
+    def held_pose(self, t_s: float, tel) -> Pose | None:
+        if tel is None:
+            return None
+        pos, _, rot = self.pipe.localizer.telemetry_to_model(tel)
+        if rot is None:
+            return None
+        if self._odo is not None:
+            th = getattr(self.pipe, "tel_history", None)
+            d = th.displacement_enu_m(self._odo[0], t_s) if th is not None and t_s > self._odo[0] else None
+            if d is not None:
+                self._odo = (t_s, self._odo[1] + d)
+                return Pose(rot, self._odo[1].copy())
+            if t_s <= self._odo[0]:
+                return Pose(rot, self._odo[1].copy())
+            self._odo, self.source = None, "gnss+offset"  # the velocity history does not cover it
+        if pos is None:
+            return None
+        return Pose(rot, pos + self.offset_m)
+
+    def __call__(self, frame, tel, save_patches: bool) -> FrameResult:
+        p = self.pipe
+        t0 = time.perf_counter()
+        img = frame.image
+        dets: Detections = p.detector.detect(img)
+        t1 = time.perf_counter()
+        pose = self.held_pose(frame.t_s, tel)
+        ids: list[str | None] = [None] * len(dets.modules)
+        written = 0
+        hold = self.hold
+        if hold is not None and pose is not None and dets.modules:
+            mid = hold.closeup.module_id
+            mi = p.plant.index(mid)
+            m = p.plant.modules[mi]
+            uv, depth = project_points(p.cam, pose, p.plant.corners_m[mi])
+            if (depth > 0).all():
+                c = uv.mean(axis=0)
+                size = min(np.linalg.norm(uv[1] - uv[0]), np.linalg.norm(uv[3] - uv[0]))
+                centers = np.array([np.asarray(d.center_px, float) for d in dets.modules])
+                dist = np.linalg.norm(centers - c, axis=1)
+                k = int(np.argmin(dist))
+                if dist[k] <= self.match_frac * size:
+                    ids[k] = mid
+                    st = hold.state(frame.t_s)
+                    if save_patches and st == "holding" and p.patch_store is not None:
+                        x = dets.modules[k]
+                        corners = np.asarray(x.corners_px, float) if x.logical_rc is not None else None
+                        patch, q, _ = module_patch(img, p.cam, pose, p.plant.corners_m[mi], m.width_m, m.height_m,
+                                                   p.patch_params, detected_center_px=x.center_px,
+                                                   detected_corners_px=corners)
+                        if q.valid and (self.best_valid is None or q.gsd_mm_px < self.best_valid[1].gsd_mm_px):
+                            self.best_valid = (frame.index, q)
+                        if p.patch_store.offer(mid, frame.index, frame.t_s, pose, patch, q):
+                            written += 1
+                            if hold.offer(frame.t_s, q) and self.best is None:
+                                self.best = (frame.index, q)
+        gnss, _, _ = p.localizer.telemetry_to_model(tel) if tel is not None else (None, None, None)
+        est = PoseEstimate(frame.index, frame.t_s, pose, None, None, 0, math.nan, "frozen",
+                           reason=f"close-up: association frozen, held pose from {self.source}")
+        if p.run is not None:
+            p.run.detections(frame.index, frame.t_s, dets, ids, [None] * len(ids), [], False,
+                             extra={"status": "frozen", "reason": est.reason, "association": "frozen"})
+            if pose is not None:
+                p.run.pose(frame.index, frame.t_s, pose, "kalman", math.nan, 0)
+        if p.flight is not None:
+            p.flight.add_frame(frame.index, frame.t_s, img)
+            tr = frame.truth
+            if tr is not None:
+                p.flight.add_truth_pose(frame.index, frame.t_s, tr.pose_model)
+                p.flight.add_visible(frame.index, tr.visible_ids, tr.visible_corners_px)
+                p.flight.add_gaps(frame.index, tr.gaps)
+        p.n_frames += 1
+        t2 = time.perf_counter()
+        return FrameResult(frame.index, frame.t_s, est, len(dets.modules), sum(1 for i in ids if i), False, "frozen",
+                           written, gnss, (t1 - t0) * 1e3, (t2 - t0) * 1e3)
+
+
+def _pass_leg(a_kind: str, b_kind: str) -> bool:
+    return a_kind != "closeup" and b_kind != "closeup"
+
+
+class ReinspectionFlight:
+    """Flies the segments of a `ReinspectionPlan` for a `MissionController`.
+
+    Parameters
+    ----------
+    rplan : the re-inspection plan (its `plan` is the controller's plan)
+    plant : the model plant
+    run_dir : run folder (plan.geojson is rewritten with the re-inspection features; closeups.csv)
+    """
+
+    def __init__(self, rplan: ReinspectionPlan, plant, run_dir: Path) -> None:
+        self.rplan, self.plant = rplan, plant
+        self.run_dir = Path(run_dir)
+        self.records: dict[str, CloseupRecord] = {}
+        self.anchors: list[dict] = []  # per segment: anchor type, benches, confirmed frames
+        write_reinspection(rplan, self.run_dir / "plan.geojson")
+
+    # ------------------------------------------------------------------ per segment
+    def segment_of(self, rp) -> SegmentPlan:
+        for i, r in enumerate(self.rplan.plan.rows):
+            if r is rp or r == rp:
+                return self.rplan.segments[i]
+        raise InspectorError(f"row plan of row {rp.row} is not a segment of the re-inspection plan")
+
+    async def fly_row(self, ctl, rp) -> bool:
+        seg = self.segment_of(rp)
+        try:
+            return await self._fly_segment(ctl, rp, seg)
+        finally:
+            ctl.pipeline.frame_hook = None
+            for c in self.rplan.closeups:
+                if c.segment == seg.index and c.module_id not in self.records:
+                    self._record(c, None, None, "skipped", "the segment ended before this close-up")
+
+    async def _fly_segment(self, ctl, rp, seg: SegmentPlan) -> bool:
+        sh, v = ctl.sh, ctl.vehicle
+        sh.row = rp.row
+        ctl._row_metrics = RowGeometryMetrics(ctl.plant, rp)
+        # 1. GNSS transit to the anchor view point
+        ctl.set_phase(f"transit to segment {seg.index + 1} (row {rp.row})")
+        anchor = np.asarray(rp.anchor_view_m, float)
+        await self._attitude(ctl, rp.yaw_deg, rp.gimbal_pitch_deg)
+        cur = ctl.cam_vehicle_now() + ctl.offset_now()
+        if anchor[2] > cur[2] + 0.5:
+            if not await ctl._goto(np.array([cur[0], cur[1], anchor[2]]), ctl.cfg.planner.transit_speed_m_s,
+                                   "climb to transit height"):
+                return False
+        if not await ctl._goto(anchor, ctl.cfg.planner.transit_speed_m_s, f"anchor view point of segment {seg.index + 1}"):
+            return False
+        # 2. association from the planned anchor, confirmed visually (bounded search along the row)
+        ap = segment_association_params(seg)
+        ctl.pipeline.start_row(rp, init=ap.init)
+        what = (f"bench gap {seg.anchor_benches[0]}/{seg.anchor_benches[1]}" if seg.anchor_type == "bench_gap"
+                else f"bench end of bench {seg.anchor_benches[0]}")
+        ctl.set_phase(f"anchor segment {seg.index + 1}")
+        ctl.monitor.set_vision_required(False)
+        conf = SegmentAnchorConfirmation(ctl.p.anchor_frames, seg.anchor_type, seg.anchor_benches)
+        sh.results = asyncio.Queue(maxsize=1)
+        axis = np.asarray(rp.end_m, float) - np.asarray(rp.start_m, float)
+        axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+        search = [anchor, anchor - axis * ctl.p.anchor_search_m, anchor + axis * ctl.p.anchor_search_m, anchor]
+        t0, k = time.monotonic(), 0
+        ctl._limiter.max_rate_m_s = 0.5
+        while not conf.confirmed:
+            if sh.abort is not None:
+                return False
+            try:
+                conf.update(await asyncio.wait_for(sh.results.get(), 1.0))
+            except asyncio.TimeoutError:
+                pass
+            el = time.monotonic() - t0
+            if el > ctl.p.anchor_timeout_s:
+                if k == 0:
+                    ctl.event(f"segment {seg.index + 1}: {what} not confirmed in {ctl.p.anchor_timeout_s:g} s: "
+                              f"bounded search +-{ctl.p.anchor_search_m:g} m along the row", logging.WARNING)
+                k_new = min(int((el - ctl.p.anchor_timeout_s) / ctl.p.anchor_search_s * (len(search) - 1)) + 1,
+                            len(search) - 1)
+                if k_new != k:
+                    ctl.pipeline.start_row(rp, init=ap.init)
+                k = k_new
+                sh.target_model_m = search[k]
+                if el > ctl.p.anchor_timeout_s + ctl.p.anchor_search_s:
+                    ctl._abort("rtl", f"segment {seg.index + 1}: {what} of row {rp.row} not confirmed after the "
+                                      f"search ({conf.n_seen} frames processed)")
+                    return False
+        sh.results = None
+        self.anchors.append({"segment": seg.index, "row": seg.row, "anchor_type": seg.anchor_type,
+                             "anchor_benches": list(seg.anchor_benches), "frames": conf.count})
+        ctl.event(f"segment {seg.index + 1} anchor confirmed: {seg.anchor_type} {seg.anchor_benches[0]}/"
+                  f"{seg.anchor_benches[1]} of row {rp.row} in {conf.count} frames (init {ap.init}), vision offset "
+                  f"{np.round(ctl.offset_now(), 2).tolist()} m")
+        t_set = time.monotonic()
+        while ctl._vehicle_dist_to(anchor) > ctl.p.settle_tol_m and time.monotonic() - t_set < ctl.p.settle_s:
+            if sh.abort is not None:
+                return False
+            sh.target_model_m = anchor
+            await asyncio.sleep(0.1)
+        # 3. the legs
+        legs = segment_legs(seg, self.rplan.closeups)
+        wps = seg.waypoints
+        kinds = [(a.kind, b.kind) for a, b in zip(wps[:-1], wps[1:])
+                 if np.linalg.norm(np.subtract(b.position_m, a.position_m)) > 1e-6]
+        ki = 0
+        for leg in legs:
+            if sh.abort is not None:
+                return False
+            if isinstance(leg, Hold):
+                if not await self._hold(ctl, leg.closeup):
+                    return False
+                continue
+            a_kind, b_kind = kinds[ki]
+            ki += 1
+            if _pass_leg(a_kind, b_kind):
+                ctl.pipeline.frame_hook = None
+                if not await self._pass(ctl, rp, leg):
+                    return False
+            else:
+                if ctl.pipeline.frame_hook is None:
+                    ctl.pipeline.frame_hook = CloseupFrames(ctl.pipeline, ctl.offset_now())
+                    ctl.event(f"dive: association frozen, held pose from {ctl.pipeline.frame_hook.source}, vision "
+                              f"offset {np.round(ctl.offset_now(), 2).tolist()} m held")
+                ctl.set_phase(f"row {rp.row} dive")
+                await self._attitude(ctl, leg.yaw_deg, leg.gimbal_pitch_deg)
+                if not await ctl._goto(leg.end_m, leg.speed_m_s, f"dive leg to {np.round(leg.end_m, 1).tolist()}",
+                                       tol_m=0.3):
+                    return False
+        ctl.pipeline.frame_hook = None
+        sh.target_model_m = np.asarray(seg.end_m, float)
+        ctl.set_phase(f"row {rp.row} segment {seg.index + 1} done")
+        return True
+
+    async def _attitude(self, ctl, yaw_deg: float, pitch_deg: float) -> None:
+        ctl.sh.yaw_deg = float(yaw_deg) % 360.0
+        ctl.sh.gimbal_pitch_deg = float(pitch_deg)
+        try:
+            await ctl.vehicle.set_gimbal(float(pitch_deg), 0.0)
+        except VehicleError as e:
+            ctl.event(f"gimbal command failed: {e}", logging.WARNING)
+            if "no gimbal" in str(e):
+                ctl._fixed_mount = True
+
+    async def _pass(self, ctl, rp, leg: RowTrack) -> bool:
+        """A pass leg, flown like a row (vision closed loop, patches on)."""
+        sh = ctl.sh
+        await self._attitude(ctl, leg.yaw_deg, leg.gimbal_pitch_deg)
+        ctl.set_phase("inspect")
+        speed = min(leg.speed_m_s, ctl.cfg.planner.max_move_per_frame_m * max(sh.proc_fps, 0.5))
+        cam_model = ctl.cam_vehicle_now() + ctl.offset_now()
+        sh.follower = RowFollower(leg, ctl.gp, s0_m=max(0.0, min(leg.progress_m(cam_model), leg.length_m)))
+        sh.follower.speed_m_s = speed
+        ctl._limiter.max_rate_m_s = leg.speed_m_s + 1.0
+        ctl._limiter.reset(ctl._limiter._last)
+        sh.inspecting = sh.save_patches = True
+        ctl.monitor.set_vision_required(True)
+        try:
+            timeout = ctl.p.row_timeout_factor * leg.length_m / max(speed, 0.3) + 30.0
+            ok = await ctl._wait(lambda: sh.follower.done(ctl.cam_vehicle_now() + ctl.offset_now()), timeout,
+                                 f"pass leg of row {rp.row}")
+        finally:
+            ctl.monitor.set_vision_required(False)
+            sh.inspecting = False
+        sh.target_model_m = np.asarray(leg.end_m, float)
+        ctl._limiter.reset(ctl._limiter._last)
+        sh.follower = None
+        return ok
+
+    async def _hold(self, ctl, c: CloseupPlan) -> bool:
+        sh = ctl.sh
+        ctl.set_phase(f"row {c.row} close-up {c.module_id}")
+        await self._attitude(ctl, c.yaw_deg, c.gimbal_pitch_deg)
+        vp = np.asarray(c.viewpoint_m, float)
+        if not await ctl._goto(vp, ctl.cfg.planner.transit_speed_m_s, f"close-up {c.module_id}", tol_m=0.3):
+            return False
+        hook = ctl.pipeline.frame_hook
+        if hook is None:
+            hook = ctl.pipeline.frame_hook = CloseupFrames(ctl.pipeline, ctl.offset_now())
+        hook.best = hook.best_valid = None
+        h = CloseupHold(c)
+        # CloseupHold runs on the frame time base (monotonic, like the frames' t_s)
+        t_start = time.monotonic()
+        h.start(t_start)
+        hook.hold = h
+        sh.save_patches = True
+        try:
+            while True:
+                if sh.abort is not None:
+                    return False
+                st = h.state(time.monotonic())
+                if st in ("done", "timeout"):
+                    break
+                sh.target_model_m = vp
+                await asyncio.sleep(0.1)
+        finally:
+            hook.hold = None
+            sh.save_patches = False
+        held = time.monotonic() - t_start
+        rec = self._record(c, hook.best if st == "done" else None, hook.best_valid, st,
+                           "" if st == "done" else h.last_reason, held)
+        if st == "done":
+            ctl.event(f"close-up {c.module_id}: saved (frame {rec.frame}, GSD {rec.gsd_mm_px:.2f} <= "
+                      f"{c.gsd_target_mm_px:g} mm/px, view {rec.view_angle_deg:.1f} deg) after {held:.1f} s")
+        else:
+            ctl.event(f"close-up {c.module_id}: timeout after {held:.1f} s ({h.last_reason}; best GSD "
+                      f"{h.best_gsd_mm_px:.2f} mm/px): reported missing", logging.WARNING)
+        return True
+
+    def _record(self, c: CloseupPlan, done, best_valid, state: str, reason: str, held_s: float = 0.0) -> CloseupRecord:
+        fq = done or best_valid
+        q = fq[1] if fq is not None else None
+        rec = CloseupRecord(c.module_id, c.segment, c.order, state, done is not None, fq[0] if fq else -1,
+                            round(held_s, 2), q.gsd_mm_px if q else math.nan, c.gsd_target_mm_px,
+                            q.view_angle_deg if q else math.nan, q.distance_m if q else math.nan, c.gsd_mm_px, reason)
+        self.records[c.module_id] = rec
+        return rec
+
+    # ------------------------------------------------------------------ outputs
+    def finish(self) -> dict:
+        """Write closeups.csv; the summary's re-inspection fields."""
+        rows = [self.records.get(c.module_id) or self._record(c, None, None, "skipped", "not flown")
+                for c in self.rplan.closeups]
+        with open(self.run_dir / "closeups.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=CLOSEUP_FIELDS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({f: (f"{getattr(r, f):.3f}" if isinstance(getattr(r, f), float) else getattr(r, f))
+                            for f in CLOSEUP_FIELDS})
+        pl = self.rplan.plan
+        return {"reinspection": {
+            "targets": len(self.rplan.targets), "closeups_planned": len(self.rplan.closeups),
+            "closeups_saved": sum(r.saved for r in rows),
+            "closeups_refused_by_plan": [r.module_id for r in self.rplan.refusals],
+            "segments": [{"index": s.index, "row": s.row, "benches": list(s.benches), "anchor_type": s.anchor_type,
+                          "anchor_benches": list(s.anchor_benches)} for s in self.rplan.segments],
+            "anchors_confirmed": self.anchors,
+            "plan_distance_m": round(pl.total_distance_m, 1)}}
+
+
+def closeup_truth(run_dir: Path, match_px: float = 20.0) -> dict[str, bool]:
+    """Sim only: per close-up (closeups.csv, saved ones) whether the detection its patch was cut from
+    is the image of that very module (nearest truth quad centre within `match_px`, as `truth_check`)."""
+    run_dir = Path(run_dir)
+    vis_path = run_dir / "flight" / "truth" / "visible.csv"
+    cu = run_dir / "closeups.csv"
+    if not vis_path.exists() or not cu.exists():
+        return {}
+    with open(cu) as fh:
+        want = {(int(r["frame"]), r["module_id"]) for r in csv.DictReader(fh) if r["saved"] == "True"}
+    frames = {f for f, _ in want}
+    vis: dict[int, dict[str, np.ndarray]] = {}
+    with open(vis_path) as fh:
+        for r in csv.DictReader(fh):
+            f = int(r["frame"])
+            if f in frames:
+                c = np.array([float(r[k]) for k in ("u0", "v0", "u1", "v1", "u2", "v2", "u3", "v3")]).reshape(4, 2)
+                vis.setdefault(f, {})[r["module_id"]] = c.mean(axis=0)
+    out = {mid: False for _, mid in want}
+    with open(run_dir / "detections.jsonl") as fh:
+        for line in fh:
+            d = json.loads(line)
+            f = int(d["frame"])
+            if f not in frames or not vis.get(f):
+                continue
+            ids = list(vis[f])
+            cs = np.array([vis[f][i] for i in ids])
+            for m in d["modules"]:
+                if (f, m.get("module_id")) not in want:
+                    continue
+                dist = np.linalg.norm(cs - np.asarray(m["corners_px"], float).mean(axis=0), axis=1)
+                k = int(np.argmin(dist))
+                out[m["module_id"]] = bool(dist[k] <= match_px and ids[k] == m["module_id"])
+    return out
+
+
+def flown_distance_m(run_dir: Path) -> float:
+    """Length of the flown path: the run's telemetry.csv velocities integrated (trapezoid; the
+    GNSS positions' noise would add to a position sum) [m]."""
+    with open(Path(run_dir) / "telemetry.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    if len(rows) < 2:
+        return 0.0
+    t = np.array([float(r["t_s"]) for r in rows])
+    v = np.array([[float(r["vn_m_s"]), float(r["ve_m_s"]), float(r["vd_m_s"])] for r in rows])
+    ok = np.isfinite(t) & np.isfinite(v).all(axis=1)
+    t, sp = t[ok], np.linalg.norm(v[ok], axis=1)
+    return float((0.5 * (sp[1:] + sp[:-1]) * np.diff(t)).sum())
