@@ -49,6 +49,7 @@ def render_1080p(frames: int = 40) -> dict:
             t0 = time.perf_counter()
             ren.render_with_truth(pose, t_s=float(t))
             with_truth.append(time.perf_counter() - t0)
+        stages = _stages(ren, times, poses)
     finally:
         cv2.setNumThreads(threads)
     med = float(np.median(plain))
@@ -56,8 +57,39 @@ def render_1080p(frames: int = 40) -> dict:
             "fps_median": round(1.0 / med, 1), "cpu_ms_median": round(1e3 * float(np.median(cpu)), 2),
             "fps_cpu_median": round(1.0 / float(np.median(cpu)), 1),
             "with_truth_ms_median": round(1e3 * float(np.median(with_truth)), 2),
-            "frames": frames, "threads": 1, "size": "1920x1080", "target_fps": 25,
+            "stage_ms_median": stages, "frames": frames, "threads": 1, "size": "1920x1080", "target_fps": 25,
             "load_avg_1min": round(os.getloadavg()[0], 2)}
+
+
+def _stages(ren, times, poses) -> dict:
+    """Median time per stage of `Renderer.render` (same calls, timed one by one) [ms]."""
+    import cv2
+
+    from sitl.render import remap_banded
+
+    acc: dict[str, list[float]] = {"ground": [], "benches": [], "glare": [], "distortion": [], "exposure_noise": []}
+    for t, pose in zip(times, poses):
+        canvas = ren._canvas
+        t0 = time.process_time()
+        order, quads = ren._visible_chunks(pose)
+        ren._draw_ground(pose, canvas, order, quads)
+        t1 = time.process_time()
+        ren._draw_benches(pose, canvas, order, quads)
+        t2 = time.process_time()
+        ren._draw_glare(pose, canvas, None, ren.world.lighting.glare_strength, order, quads,
+                        cover=ren._cover if order else None)
+        t3 = time.process_time()
+        img = remap_banded(canvas, ren._map1, ren._map2, cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
+        t4 = time.process_time()
+        cv2.multiply(img, ren._vignette, dst=img, scale=1.0 / 255.0)
+        h, w = img.shape[:2]
+        cv2.add(img, ren._noise_pos[:h, :w], dst=img)
+        cv2.subtract(img, ren._noise_neg[:h, :w], dst=img)
+        t5 = time.process_time()
+        for k, a, b in (("ground", t0, t1), ("benches", t1, t2), ("glare", t2, t3), ("distortion", t3, t4),
+                        ("exposure_noise", t4, t5)):
+            acc[k].append(b - a)
+    return {k: round(1e3 * float(np.median(v)), 2) for k, v in acc.items()}
 
 
 BENCHMARKS = {"render_1080p": render_1080p}

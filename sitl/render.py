@@ -195,7 +195,7 @@ class Renderer:
         self._canvas = np.empty((self._ch, self._cw, 3), np.uint8)
         self._half = np.empty((self._gh, self._gw, 3), np.uint8)
         self._cover = np.empty((self._ch, self._cw), np.uint8)
-        self._shade = np.empty((self._gh, self._gw), np.uint8)
+        self._shade = np.empty((self._gh, self._gw, 3), np.uint8)
         self._erode_kernel = np.ones((3, 3), np.uint8)
         # coarse grid whose resize (INTER_LINEAR, pixel-centre aligned) lands on half-canvas pixels
         nu, nv = (self._gw + 3) // 4, (self._gh + 3) // 4
@@ -448,10 +448,10 @@ class Renderer:
                   & (v.max(axis=1) >= 0) & (v.min(axis=1) <= self._gh))
             polys = np.round(np.stack([u[ok], v[ok]], axis=2) * 16).astype(np.int32)  # (K, 4, 2)
             for poly in polys:
-                cv2.fillConvexPoly(shade, poly, val, cv2.LINE_AA, shift=4)
-            if len(polys):  # one channel drawn and blurred, the same factor on all three
+                cv2.fillConvexPoly(shade, poly, (val, val, val), cv2.LINE_AA, shift=4)
+            if len(polys):
                 shade = cv2.blur(shade, (3, 3))
-                cv2.multiply(half, cv2.merge([shade, shade, shade]), dst=half, scale=1.0 / 255.0)
+                cv2.multiply(half, shade, dst=half, scale=1.0 / 255.0)
         # 2x upscale (INTER_LINEAR, pixel-centre aligned) block by block: a block of half-canvas
         # pixels [x0 - 1, x1 + 1) gives exactly the canvas pixels [2 x0, 2 x1) of the full resize
         gw, gh = self._gw, self._gh
@@ -603,7 +603,7 @@ class Renderer:
         if np.hypot(bx, by) >= 1.0:
             img = cv2.filter2D(img, -1, _line_kernel(bx, by), borderType=cv2.BORDER_REFLECT)
         gain = exposure * self.world.lighting.exposure
-        cv2.multiply(img, self._vignette, dst=img, scale=gain / 255.0)
+        img = cv2.multiply(img, self._vignette, scale=gain / 255.0)
         if noise and self._noise_sigma > 0:
             rng = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0xFFFFFFFFFFFF])
             ox, oy = rng.integers(0, _NOISE_PAD, 2)
