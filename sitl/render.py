@@ -6,7 +6,8 @@ How it works (per frame):
    enough to hold the undistorted footprint of every image pixel).
 2. Ground: a tileable texture on the plane ``z = ground_z_m`` warped by one homography at half
    resolution (wrap-around tiling), darkened inside the shadows the benches cast along the sun
-   direction, then upscaled; sky above the horizon.
+   direction, then upscaled; sky above the horizon. Only the parts some canvas pixel outside
+   every bench quad needs are looked up and upscaled (`_ground_blocks`; pixel-identical).
 3. Benches, far to near (painter's order handles occlusion): each bench is its own tilted plane.
    It is split into chunks of a few module columns; each chunk's pre-rendered texture (cells,
    busbars, bright aluminium frames, dark inter-module gaps; a mip level chosen from the chunk's
@@ -113,6 +114,8 @@ class Renderer:
     seed : noise seed (frames are a deterministic function of seed, pose and t_s)
     noise_sigma : sensor noise standard deviation [DN]
     vignetting : relative brightness loss at the image corners [-]
+
+    Not safe for concurrent calls from several threads (per-frame buffers are reused).
     """
 
     def __init__(self, world: World, cam: CameraModel, seed: int = 0, noise_sigma: float = 3.0,
