@@ -161,7 +161,8 @@ def wait_until(pred, timeout_s: float, interval_s: float = 0.05) -> bool:
 
 # Files whose tests fly a whole mission on the embedded simulator in real time (app + simulator
 # process + renderer): they share one xdist worker so two of them never compete for the 2 cores.
-_MISSION_FLIGHT_FILES = ("test_mission_sim.py", "test_mission_faults.py", "test_mission_thermal.py")
+_MISSION_FLIGHT_FILES = ("test_mission_sim.py", "test_mission_faults.py", "test_mission_thermal.py",
+                        "test_mission_reinspect.py")
 
 
 def pytest_collection_modifyitems(config, items):

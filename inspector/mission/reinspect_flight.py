@@ -123,7 +123,7 @@ class CloseupFrames:
     get their lines, the flight folder its frame and truth, as in `FramePipeline.process`.
     """
 
-    def __init__(self, pipeline, offset_m: np.ndarray, match_frac: float = 0.5) -> None:
+    def __init__(self, pipeline, offset_m: np.ndarray, match_frac: float = 0.5, start=None) -> None:
         self.pipe = pipeline
         self.offset_m = np.asarray(offset_m, float).reshape(3)
         self.match_frac = float(match_frac)
@@ -133,7 +133,10 @@ class CloseupFrames:
         self.best_valid: tuple | None = None  # (frame, quality) of the best valid patch seen
         ref = getattr(pipeline, "_ref", None)  # (t_s, pose) of the last accepted PnP frame
         self._odo: tuple[float, np.ndarray] | None = (ref[0], np.asarray(ref[1].position_m, float)) if ref else None
-        self.source = "odometry" if self._odo is not None else "gnss+offset"
+        self.source = "odometry from the last PnP pose" if self._odo is not None else "gnss+offset"
+        if start is not None:  # (t_s, position) consistent with the held attitude
+            self._odo = (float(start[0]), np.asarray(start[1], float).reshape(3))
+            self.source = "odometry from the attitude-held fix"
 
     def held_pose(self, t_s: float, tel) -> Pose | None:
         if tel is None:
@@ -209,6 +212,31 @@ class CloseupFrames:
         t2 = time.perf_counter()
         return FrameResult(frame.index, frame.t_s, est, len(dets.modules), sum(1 for i in ids if i), False, "frozen",
                            written, gnss, (t1 - t0) * 1e3, (t2 - t0) * 1e3)
+
+
+def position_with_attitude(cam, r_world_from_cam: np.ndarray, image_px: np.ndarray, world_m: np.ndarray) -> np.ndarray | None:
+    """Camera position that best explains 2D-3D correspondences with the attitude held fixed (least
+    squares: every ray from the camera centre through its pixel passes through its 3D point) [m].
+
+    Used at the start of a dive: the PnP pose trades position against rotation (in the flight test
+    0.45 m along the row against 1.8 deg); the dive holds the gimbal attitude, so its odometry must
+    start from the position consistent with that attitude. None with fewer than 3 points.
+    """
+    from inspector.camera import undistort_pixels
+
+    px = np.asarray(image_px, float).reshape(-1, 2)
+    X = np.asarray(world_m, float).reshape(-1, 3)
+    if len(px) < 3:
+        return None
+    u = undistort_pixels(cam, px)
+    b = np.stack([(u[:, 0] - cam.cx) / cam.fx, (u[:, 1] - cam.cy) / cam.fy, np.ones(len(u))], axis=1)
+    d = b @ np.asarray(r_world_from_cam, float).T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = proj.sum(axis=0)
+    if np.linalg.cond(A) > 1e6:
+        return None
+    return np.linalg.solve(A, np.einsum("nij,nj->i", proj, X))
 
 
 def _pass_leg(a_kind: str, b_kind: str) -> bool:
@@ -333,7 +361,8 @@ class ReinspectionFlight:
                     return False
             else:
                 if ctl.pipeline.frame_hook is None:
-                    ctl.pipeline.frame_hook = CloseupFrames(ctl.pipeline, ctl.offset_now())
+                    start = await self._settle_before_dive(ctl, rp, leg)
+                    ctl.pipeline.frame_hook = CloseupFrames(ctl.pipeline, ctl.offset_now(), start=start)
                     ctl.event(f"dive: association frozen, held pose from {ctl.pipeline.frame_hook.source}, vision "
                               f"offset {np.round(ctl.offset_now(), 2).tolist()} m held")
                 ctl.set_phase(f"row {rp.row} dive")
@@ -345,6 +374,46 @@ class ReinspectionFlight:
         sh.target_model_m = np.asarray(seg.end_m, float)
         ctl.set_phase(f"row {rp.row} segment {seg.index + 1} done")
         return True
+
+    async def _settle_before_dive(self, ctl, rp, leg: RowTrack, frames: int = 2, timeout_s: float = 6.0):
+        """Stop on the pass point and wait for `frames` accepted, plausible PnP poses taken at rest
+        (bounded): the dive's odometry starts from the last of them. Measured in the flight test: the
+        last PnP pose taken while moving along the pass was 0.3-0.5 m off along the row (up to half
+        a module pitch at the close-up), at rest a few centimetres."""
+        sh = ctl.sh
+        ctl.set_phase(f"row {rp.row} pass settle")
+        sh.target_model_m = np.asarray(leg.start_m, float)
+        t0 = time.monotonic()
+        last = sh.last_result.frame if sh.last_result is not None else -1
+        n = 0
+        while time.monotonic() - t0 < timeout_s and n < frames:
+            if sh.abort is not None:
+                return
+            await asyncio.sleep(0.05)
+            r = sh.last_result
+            L = ctl.vehicle.latest
+            speed = float(np.linalg.norm([L.vn_m_s, L.ve_m_s, L.vd_m_s])) if math.isfinite(L.vn_m_s) else 0.0
+            if r is None or r.frame == last:
+                continue
+            last = r.frame
+            if speed < 0.15 and r.estimate.status == "pnp" and r.plausible:
+                n += 1
+        if n < frames:
+            ctl.event(f"dive: only {n} accepted PnP poses at rest within {timeout_s:g} s; the odometry starts "
+                      f"from the last accepted one", logging.WARNING)
+        # the odometry's start: the position consistent with the held (gimbal) attitude, from the
+        # last processed frame's correspondences (else the last accepted PnP pose)
+        a, r = ctl.pipeline.last_association, sh.last_result
+        if a is None or r is None or a.frame != r.frame or r.estimate.status != "pnp" or not r.plausible:
+            return None
+        tel = ctl.tel_hist.at(r.t_s)
+        rot = ctl.pipeline.localizer.telemetry_to_model(tel)[2] if tel is not None else None
+        if rot is None or a.world_m is None or len(a.world_m) < 3:
+            return None
+        c = position_with_attitude(ctl.pipeline.cam, rot, a.image_px, a.world_m)
+        if c is None or np.linalg.norm(c - r.estimate.pose.position_m) > 2.0:
+            return None
+        return (r.t_s, c)
 
     async def _attitude(self, ctl, yaw_deg: float, pitch_deg: float) -> None:
         ctl.sh.yaw_deg = float(yaw_deg) % 360.0

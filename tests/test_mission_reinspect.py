@@ -1,0 +1,108 @@
+"""Targeted re-inspection flown closed loop: `inspector sim MISSION --modules FILE` on the embedded
+simulator (one row of three benches with gaps, neighbouring rows, 960x540, edge detector), plus the
+segment anchor confirmation and the flown-distance helper on synthetic inputs."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inspector.estimation.localizer import PoseEstimate
+from inspector.mission.inspection import FrameResult
+from inspector.mission.reinspect_flight import SegmentAnchorConfirmation, flown_distance_m
+from inspector.plant import LayoutSpec, generate_layout, save_plant
+from tests.mission_helpers import run_sim, short_mission
+
+TARGETS = ("1-1-0-2", "1-1-1-4", "1-2-0-3")  # benches 1 and 2 of row 1: the segment starts at gap 0/1
+
+
+def _result(gaps=(), bench_end=False, status="pnp", plausible=True) -> FrameResult:
+    est = PoseEstimate(0, 0.0, None, None, None, 10, 1.0, status)
+    return FrameResult(0, 0.0, est, 10, 10, bench_end, "tracking", 0, None, 1.0, 2.0, plausible=plausible,
+                       gaps=tuple(gaps))
+
+
+def test_gap_confirmation_counts_only_the_planned_gap():
+    c = SegmentAnchorConfirmation(3, "bench_gap", (0, 1))
+    for r in (_result([(1, 2)]), _result([(0, 1)], status="rejected"), _result([(0, 1)], plausible=False),
+              _result(bench_end=True)):
+        c.update(r)
+    assert c.count == 0 and not c.confirmed
+    c.update(_result([(0, 1)]))
+    c.update(_result([(1, 2), (0, 1)]))
+    assert not c.confirmed
+    c.update(_result([(0, 1)]))
+    assert c.confirmed and c.count == 3
+    e = SegmentAnchorConfirmation(2, "bench_end", (2, 2))
+    e.update(_result([(0, 1)]))
+    e.update(_result(bench_end=True))
+    assert not e.confirmed
+    e.update(_result(bench_end=True))
+    assert e.confirmed
+    with pytest.raises(Exception, match="anchor_type"):
+        SegmentAnchorConfirmation(2, "gap", (0, 1))
+
+
+def test_flown_distance_integrates_the_telemetry_velocity(tmp_path):
+    # 10 s east at 2 m/s, then 5 s up at 1 m/s: 25 m
+    with open(tmp_path / "telemetry.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "lat_deg", "lon_deg", "alt_m", "vn_m_s", "ve_m_s", "vd_m_s"])
+        for t in np.arange(0.0, 15.0 + 1e-9, 0.05):
+            ve, vd = (2.0, 0.0) if t < 10.0 else (0.0, -1.0)
+            w.writerow([f"{t:.2f}", 50.0, 14.0, 300.0, 0.0, ve, vd])
+    assert flown_distance_m(tmp_path) == pytest.approx(25.0, abs=0.1)
+
+
+def _mission(folder: Path) -> tuple[Path, Path]:
+    toml = short_mission(folder)
+    cols = (6, 6, 6)
+    spec = LayoutSpec(benches_cols=(cols, cols, cols), lines_per_bench=2, orientation="portrait", row_pitch_m=7.5,
+                      first_row_origin_m=(-sum(cols) / 2.0 - 1.2, -7.5, 0.0))
+    save_plant(generate_layout(spec, "reinspect", (14.4012, 50.1034, 300.0)), folder / "reinspect.geojson")
+    toml.write_text(toml.read_text().replace('plant = "short.geojson"', 'plant = "reinspect.geojson"')
+                    .replace('name = "short"', 'name = "reinspect"'))
+    targets = folder / "targets.txt"
+    targets.write_text("# suspects\n" + "\n".join(TARGETS) + "\n")
+    return toml, targets
+
+
+def test_reinspection_flight_closeups_verified(tmp_path):
+    """Close-ups at 10 mm/px (planned 9.0 mm/px at 6.1 m: 960x540, fx 679 px; the 5 mm/px default
+    would need 3.1 m, inside the 4 m clearance); the pass at the mission's 12 m standoff."""
+    toml, targets = _mission(tmp_path / "m")
+    out = tmp_path / "run"
+    rc, s, log = run_sim(toml, out, "--modules", str(targets), "--closeup-gsd", "10", "--pass-standoff", "0",
+                         timeout_s=300.0)
+    assert s, log[-3000:]
+    assert s["landed"] and s["outcome"] == "completed", log[-3000:]
+    ri = s["reinspection"]
+    assert [c["module_id"] for c in ri["closeups"]] == list(TARGETS)
+    for c in ri["closeups"]:
+        assert c["saved"] and c["state"] == "done", c
+        assert c["gsd_mm_px"] <= 10.0 + 1e-9 and c["view_angle_deg"] <= 30.0, c
+        assert c["verified"], c  # the detection the patch was cut from is that module (sim truth)
+    assert ri["closeups_wrong"] == 0
+    # every close-up patch is in the store's patches under the plan's id
+    with open(out / "closeups.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        assert (out / "patches" / r["module_id"] / f"{int(r['frame']):06d}.png").exists(), r
+    # the segment started at the planned bench gap
+    assert ri["segments"][0]["anchor_type"] == "bench_gap" and ri["segments"][0]["anchor_benches"] == [0, 1]
+    assert ri["anchors_confirmed"] and ri["anchors_confirmed"][0]["anchor_benches"] == [0, 1]
+    ev = (out / "events.log").read_text()
+    assert "segment 1 anchor confirmed: bench_gap 0/1 of row 1" in ev
+    assert ev.index("anchor confirmed") < ev.index("close-up 1-1-0-2: saved")
+    # distances reported: flown (telemetry) and the plans
+    assert math.isfinite(ri["flown_distance_m"]) and ri["flown_distance_m"] > 0.5 * ri["plan_distance_m"]
+    assert ri["full_row_plan_distance_m"] > 0
+    assert s["success"] and rc == 0
+    from inspector.mission.reinspection import read_reinspection
+
+    rplan = read_reinspection(out / "plan.geojson")
+    assert rplan.targets == TARGETS and rplan.segments[0].anchor_benches == (0, 1)
