@@ -73,10 +73,10 @@ def _mission(folder: Path) -> tuple[Path, Path]:
 
 def test_reinspection_flight_closeups_verified(tmp_path):
     """Close-ups at 10 mm/px (planned 9.0 mm/px at 6.1 m: 960x540, fx 679 px; the 5 mm/px default
-    would need 3.1 m, inside the 4 m clearance); the pass at the mission's 12 m standoff."""
+    would need 3.1 m, inside the 4 m clearance); the segment pass at the re-inspection's default 15 m."""
     toml, targets = _mission(tmp_path / "m")
     out = tmp_path / "run"
-    rc, s, log = run_sim(toml, out, "--modules", str(targets), "--closeup-gsd", "10", "--pass-standoff", "0",
+    rc, s, log = run_sim(toml, out, "--modules", str(targets), "--closeup-gsd", "10",
                          timeout_s=300.0)
     assert s, log[-3000:]
     assert s["landed"] and s["outcome"] == "completed", log[-3000:]

@@ -329,6 +329,7 @@ class ReinspectionFlight:
                                       f"search ({conf.n_seen} frames processed)")
                     return False
         sh.results = None
+        self._anchor_offset = ctl.offset_now().copy()
         self.anchors.append({"segment": seg.index, "row": seg.row, "anchor_type": seg.anchor_type,
                              "anchor_benches": list(seg.anchor_benches), "frames": conf.count})
         ctl.event(f"segment {seg.index + 1} anchor confirmed: {seg.anchor_type} {seg.anchor_benches[0]}/"
@@ -362,6 +363,11 @@ class ReinspectionFlight:
             else:
                 if ctl.pipeline.frame_hook is None:
                     start = await self._settle_before_dive(ctl, rp, leg)
+                    moved = float(np.linalg.norm(ctl.offset_now() - self._anchor_offset))
+                    if moved > 1.0:  # a pass association gone wrong shows as a jump of the offset
+                        ctl.event(f"dive: the vision offset moved {moved:.2f} m since the anchor confirmation: the "
+                                  f"pass association may be off, the close-ups may show the wrong modules",
+                                  logging.WARNING)
                     ctl.pipeline.frame_hook = CloseupFrames(ctl.pipeline, ctl.offset_now(), start=start)
                     ctl.event(f"dive: association frozen, held pose from {ctl.pipeline.frame_hook.source}, vision "
                               f"offset {np.round(ctl.offset_now(), 2).tolist()} m held")
