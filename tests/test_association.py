@@ -195,3 +195,34 @@ def test_ppa2_replica_gaps_of_the_neighbouring_row_and_ids(replicas, tmp_path):
                 truth_fp_per_frame=0.5, truth_seed=3)
     assert r["gap_possible_other"] - r["gap_found_other"] <= 2, r
     assert r["id_accuracy"] >= 0.999 and r["neighbour_frames"] == 0, r
+
+
+@pytest.mark.parametrize("drop_side", ["a", "b"])
+@pytest.mark.parametrize("line", [0, 1])
+def test_gap_start_with_the_module_next_to_the_gap_missed_on_one_line(world, drop_side, line):
+    """A missed module beside the gap makes that line's pair "wide": one of its modules is a column
+    further from the gap than the pair says. Seeding from it gave the whole line one column off
+    (18 of 37 ids wrong); the narrow line's seeds carry over to it instead."""
+    plant, cam = world
+    for start_m in (9.0, 10.5, 20.0):
+        pose = scenes.flight_poses(plant, 1, start_m, 0.33, 1, standoff_m=16)[0]
+        tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+        dets = scenes.detections_from_truth(tf, np.random.default_rng(0), noise_px=1.0, drop_p=0.0, n_false=0,
+                                            cam=cam)
+        drop = set()
+        for g in plant.bench_gaps(1):
+            bench = plant.bench(1, g.bench_a if drop_side == "a" else g.bench_b)
+            drop.add(plant.ids[bench.grid[line, bench.grid.shape[1] - 1 if drop_side == "a" else 0]])
+        centres = tf.visible_px.mean(axis=1)
+
+        def true_id(d):
+            return plant.ids[tf.visible_idx[int(np.argmin(np.linalg.norm(centres - np.asarray(d.center_px), axis=1)))]]
+
+        keep = [d for d in dets if true_id(d) not in drop]
+        assoc = Associator(plant, cam, 1, AssociationParams(direction=1, init="gap"))
+        a = assoc.update(0, 0.0, keep, scenes.render(plant, cam, pose), pose)
+        assert a.status == "initialised"
+        labelled = [(ad.module_id, true_id(ad.detection)) for ad in a.detections if ad.module_id is not None]
+        n_row = sum(1 for d in keep if plant.module(true_id(d)).row == 1)
+        assert len(labelled) >= 0.9 * n_row, (start_m, len(labelled), n_row)
+        assert all(m == t for m, t in labelled), (start_m, [p for p in labelled if p[0] != p[1]][:4])

@@ -67,6 +67,38 @@ class AssociationParams:
     init_max_offset_m: float = 6.0
 
 
+def _seed_lines_across(s: Structure, gi: int, seeds: dict[int, list[tuple[int, int]]],
+                       tol_frac: float = 0.35) -> dict[int, list[tuple[int, int]]]:
+    """Seeds for the lines of row group `gi` that have none, from a seeded line of the group: the
+    module of the same column sits one module height (the quad's own, slanted, height vector) per
+    line below or above. A detection within `tol_frac` of a module width of that prediction takes
+    the column. Used at a gap initialisation where a line's pair was missed or wide."""
+    from inspector.vision.anchors import _down_vector
+
+    group = list(s.rows[gi])
+    src = [li for li in group if seeds.get(li)]
+    if not src:
+        return seeds
+    along = s.lines[group[0]].direction
+    for li in group:
+        if li not in seeds or seeds[li]:
+            continue
+        lf = min(src, key=lambda x: abs(group.index(x) - group.index(li)))
+        steps = group.index(li) - group.index(lf)  # lines are ordered top -> bottom
+        cand = np.array([s.detections[m].center_px for m in s.lines[li].members], float).reshape(-1, 2)
+        got = []
+        for i, k in seeds[lf]:
+            m = s.lines[lf].members[i]
+            c = np.asarray(s.detections[m].corners_px, float)
+            pred = c.mean(axis=0) + steps * _down_vector(c, along)
+            w = float(s.extents_px[m, 0])
+            d = np.linalg.norm(cand - pred, axis=1) if cand.size else np.array([])
+            if d.size and float(d.min()) <= tol_frac * w:
+                got.append((int(np.argmin(d)), int(k)))
+        seeds[li] = got
+    return seeds
+
+
 @dataclass(frozen=True, slots=True)
 class AssociatedDetection:
     """One detection of the frame with its track and (if associated) module id."""
@@ -484,6 +516,11 @@ class Associator:
         if self.p.init in ("gap", "any") and pose is not None:
             gaps = [g for g in anchors.gaps if g.row_group == gi]
             model = self.plant.bench_gaps(self.row)
+            # a pair that spans the gap AND a missed module next to it: one of its two modules is a
+            # column further from the gap than the pair says, so it must not seed ids. Told apart
+            # from a plain (possibly wide) bench gap by its spacing against the model's.
+            ratio_of = {(c.line, c.a): c.ratio_med for c in s.gap_candidates}
+            normal_step = float(np.median(np.diff(np.sort(self.chain.x_m)))) / self.chain.width_m
             if gaps and model:
                 uv, depth = project_points(self.cam, pose, np.array([g.center_m for g in model]))
                 for g in gaps:
@@ -498,10 +535,18 @@ class Associator:
                     mg = model[j]
                     ka = self.chain.k_of[(mg.bench_a, self.plant.bench(self.row, mg.bench_a).n_cols - 1)]
                     kb = ka + 1
-                    for li, a, b in g.pairs:
-                        if li in seeds:
-                            seeds[li] += [(a, ka), (b, kb)] if sgn > 0 else [(a, kb), (b, ka)]
-                    return seeds
+                    exp_gap = self.chain.step_ratio(ka, 1, 1) / normal_step  # in plain pitches
+
+                    def spans_a_miss(li: int, a: int) -> bool:
+                        r = ratio_of.get((li, a))
+                        return r is not None and abs(r - (exp_gap + 1.0)) < abs(r - exp_gap)
+
+                    narrow = [(li, a, b) for li, a, b in g.pairs if li in seeds and not spans_a_miss(li, a)]
+                    if not narrow:
+                        continue
+                    for li, a, b in narrow:
+                        seeds[li] += [(a, ka), (b, kb)] if sgn > 0 else [(a, kb), (b, ka)]
+                    return _seed_lines_across(s, gi, seeds)
         return seeds
 
     def _end_consistent(self, s: Structure, e, k: int, pose: Pose) -> bool:
