@@ -375,7 +375,10 @@ def test_mission_vehicle_adapter_flies_an_offboard_leg_and_lands(flight_backend)
                 if math.dist(local, (target.north_m, target.east_m, target.down_m)) < 0.3:
                     break
                 await asyncio.sleep(0.2)
-            assert math.dist(local, (target.north_m, target.east_m, target.down_m)) < 0.3, local
+                # streamed as the controller streams its setpoints (not left to MAVSDK's re-send alone)
+                await v.set_position_velocity_ned(target)
+            assert math.dist(local, (target.north_m, target.east_m, target.down_m)) < 0.3, \
+                (local, v.latest.flight_mode, v.latest.armed, v.n_setpoints)
             assert abs(((v.latest.yaw_deg - 30.0) + 180) % 360 - 180) < 3.0
             assert v.latest.flight_mode == "OFFBOARD" and v.latest.armed and v.latest.in_air
             await v.land()

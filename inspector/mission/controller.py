@@ -38,7 +38,6 @@ import numpy as np
 from inspector.dashboard import MissionSnapshot, SnapshotBox, run_dashboard
 from inspector.errors import InspectorError, VehicleError
 from inspector.estimation.localizer import TelemetrySample
-from inspector.geo import enu_to_ned
 from inspector.mission.guidance import (GuidanceParams, OffsetEstimator, RateLimiter, RowFollower, RowTrack,
                                         make_setpoint)
 from inspector.mission.inspection import (AnchorConfirmation, FlightStats, FramePipeline, FrameResult,
@@ -623,6 +622,37 @@ class MissionController:
         return await self._wait(lambda: self._vehicle_dist_to(self.sh.target_model_m) < (tol_m or self.p.transit_tol_m),
                                 timeout, what)
 
+    async def _settle_at(self, p_model) -> bool:
+        """Hold `p_model` until the vehicle is within settle_tol_m of it or settle_s passed
+        (False: the mission was aborted meanwhile)."""
+        t_set = time.monotonic()
+        while self._vehicle_dist_to(p_model) > self.p.settle_tol_m and time.monotonic() - t_set < self.p.settle_s:
+            if self.sh.abort is not None:
+                return False
+            self.sh.target_model_m = p_model
+            await asyncio.sleep(0.1)
+        return True
+
+    async def _follow_track(self, track: RowTrack, speed_m_s: float, what: str) -> bool:
+        """Fly `track` closed loop with the RowFollower from the camera's current progress, patches
+        on and vision required, until its end (False: timeout or abort). The follower stays set."""
+        sh = self.sh
+        cam_model = self.cam_vehicle_now() + self.offset_now()
+        sh.follower = RowFollower(track, self.gp, s0_m=max(0.0, min(track.progress_m(cam_model), track.length_m)))
+        sh.follower.speed_m_s = speed_m_s  # follows the measured processing rate from here on
+        self._limiter.max_rate_m_s = track.speed_m_s + 1.0
+        self._limiter.reset(self._limiter._last)
+        sh.inspecting = True
+        sh.save_patches = True
+        self.monitor.set_vision_required(True)
+        try:
+            timeout = self.p.row_timeout_factor * track.length_m / max(speed_m_s, 0.3) + 30.0
+            return await self._wait(lambda: sh.follower.done(self.cam_vehicle_now() + self.offset_now()), timeout,
+                                    what)
+        finally:
+            self.monitor.set_vision_required(False)
+            sh.inspecting = False
+
     async def _sequence(self) -> str:
         v = self.vehicle
         sh = self.sh
@@ -722,11 +752,8 @@ class MissionController:
         #    only just started: without this the first metres of the row are flown at the GNSS standoff)
         self.set_phase(f"anchor row {rp.row} settle")
         t_set = time.monotonic()
-        while self._vehicle_dist_to(anchor) > self.p.settle_tol_m and time.monotonic() - t_set < self.p.settle_s:
-            if sh.abort is not None:
-                return False
-            sh.target_model_m = anchor
-            await asyncio.sleep(0.1)
+        if not await self._settle_at(anchor):
+            return False
         self.event(f"settled at the anchor view point in {time.monotonic() - t_set:.1f} s, vision offset "
                    f"{np.round(self.offset_now(), 2).tolist()} m")
         # 4. vision-closed-loop row inspection
@@ -737,22 +764,8 @@ class MissionController:
             self.event(f"row speed {speed:.2f} m/s (planned {rp.speed_m_s:.2f}): processing at {self.sh.proc_fps:.1f} fps",
                        logging.WARNING)
         track = RowTrack(track.start_m, track.end_m, rp.yaw_deg, rp.gimbal_pitch_deg, rp.speed_m_s)
-        cam_model = self.cam_vehicle_now() + self.offset_now()
-        sh.follower = RowFollower(track, self.gp, s0_m=max(0.0, min(track.progress_m(cam_model), track.length_m)))
-        sh.follower.speed_m_s = speed  # follows the measured processing rate from here on
-        self._limiter.max_rate_m_s = rp.speed_m_s + 1.0
-        self._limiter.reset(self._limiter._last)
-        sh.inspecting = True
-        sh.save_patches = True
-        self.monitor.set_vision_required(True)
-        try:
-            timeout = self.p.row_timeout_factor * track.length_m / max(speed, 0.3) + 30.0
-            ok = await self._wait(lambda: sh.follower.done(self.cam_vehicle_now() + self.offset_now()), timeout,
-                                  f"end of row {rp.row}")
-        finally:
-            self.monitor.set_vision_required(False)
-            sh.inspecting = False
-            # keep saving patches of the last frames at the row end
+        ok = await self._follow_track(track, speed, f"end of row {rp.row}")
+        # (patches of the last frames at the row end are still saved)
         # 4. hold at the end, stop patches
         end_hold = np.asarray(sh.follower.track.end_m, float) if sh.follower else None
         sh.target_model_m = end_hold

@@ -43,7 +43,7 @@ import numpy as np
 from inspector.camera import project_points
 from inspector.errors import InspectorError, VehicleError
 from inspector.estimation.localizer import PoseEstimate
-from inspector.mission.guidance import RowFollower, RowTrack
+from inspector.mission.guidance import RowTrack
 from inspector.mission.inspection import AnchorConfirmation, FrameResult, RowGeometryMetrics
 from inspector.mission.reinspection import (CloseupHold, CloseupPlan, Hold, ReinspectionPlan, SegmentPlan,
                                             segment_association_params, segment_legs, write_reinspection)
@@ -278,7 +278,7 @@ class ReinspectionFlight:
                     self._record(c, None, None, "skipped", "the segment ended before this close-up")
 
     async def _fly_segment(self, ctl, rp, seg: SegmentPlan) -> bool:
-        sh, v = ctl.sh, ctl.vehicle
+        sh = ctl.sh
         sh.row = rp.row
         ctl._row_metrics = RowGeometryMetrics(ctl.plant, rp)
         # 1. GNSS transit to the anchor view point
@@ -335,12 +335,8 @@ class ReinspectionFlight:
         ctl.event(f"segment {seg.index + 1} anchor confirmed: {seg.anchor_type} {seg.anchor_benches[0]}/"
                   f"{seg.anchor_benches[1]} of row {rp.row} in {conf.count} frames (init {ap.init}), vision offset "
                   f"{np.round(ctl.offset_now(), 2).tolist()} m")
-        t_set = time.monotonic()
-        while ctl._vehicle_dist_to(anchor) > ctl.p.settle_tol_m and time.monotonic() - t_set < ctl.p.settle_s:
-            if sh.abort is not None:
-                return False
-            sh.target_model_m = anchor
-            await asyncio.sleep(0.1)
+        if not await ctl._settle_at(anchor):
+            return False
         # 3. the legs
         legs = segment_legs(seg, self.rplan.closeups)
         wps = seg.waypoints
@@ -437,20 +433,7 @@ class ReinspectionFlight:
         await self._attitude(ctl, leg.yaw_deg, leg.gimbal_pitch_deg)
         ctl.set_phase("inspect")
         speed = min(leg.speed_m_s, ctl.cfg.planner.max_move_per_frame_m * max(sh.proc_fps, 0.5))
-        cam_model = ctl.cam_vehicle_now() + ctl.offset_now()
-        sh.follower = RowFollower(leg, ctl.gp, s0_m=max(0.0, min(leg.progress_m(cam_model), leg.length_m)))
-        sh.follower.speed_m_s = speed
-        ctl._limiter.max_rate_m_s = leg.speed_m_s + 1.0
-        ctl._limiter.reset(ctl._limiter._last)
-        sh.inspecting = sh.save_patches = True
-        ctl.monitor.set_vision_required(True)
-        try:
-            timeout = ctl.p.row_timeout_factor * leg.length_m / max(speed, 0.3) + 30.0
-            ok = await ctl._wait(lambda: sh.follower.done(ctl.cam_vehicle_now() + ctl.offset_now()), timeout,
-                                 f"pass leg of row {rp.row}")
-        finally:
-            ctl.monitor.set_vision_required(False)
-            sh.inspecting = False
+        ok = await ctl._follow_track(leg, speed, f"pass leg of row {rp.row}")
         sh.target_model_m = np.asarray(leg.end_m, float)
         ctl._limiter.reset(ctl._limiter._last)
         sh.follower = None
