@@ -622,6 +622,42 @@ class MissionController:
         return await self._wait(lambda: self._vehicle_dist_to(self.sh.target_model_m) < (tol_m or self.p.transit_tol_m),
                                 timeout, what)
 
+    async def _confirm_anchor(self, rp: RowPlan, anchor_m, conf, init: str, what: str, what_abort: str) -> bool:
+        """Feed processed frames to `conf` (AnchorConfirmation-like) until it confirms; after
+        anchor_timeout_s search +- anchor_search_m along the row (the association restarted with
+        `init` at each search point), RTL after anchor_search_s more (False: aborted)."""
+        sh = self.sh
+        sh.results = asyncio.Queue(maxsize=1)
+        axis = RowTrack(np.asarray(rp.start_m, float), np.asarray(rp.end_m, float), rp.yaw_deg, rp.gimbal_pitch_deg,
+                        rp.speed_m_s).axis
+        search = [anchor_m, anchor_m - axis * self.p.anchor_search_m, anchor_m + axis * self.p.anchor_search_m,
+                  anchor_m]
+        t0, k = time.monotonic(), 0
+        self._limiter.max_rate_m_s = 0.5
+        while not conf.confirmed:
+            if sh.abort is not None:
+                return False
+            try:
+                conf.update(await asyncio.wait_for(sh.results.get(), 1.0))
+            except asyncio.TimeoutError:
+                pass
+            el = time.monotonic() - t0
+            if el > self.p.anchor_timeout_s:
+                if k == 0:
+                    self.event(f"{what} not confirmed in {self.p.anchor_timeout_s:g} s: bounded search "
+                               f"+-{self.p.anchor_search_m:g} m along the row", logging.WARNING)
+                seg = (el - self.p.anchor_timeout_s) / self.p.anchor_search_s * (len(search) - 1)
+                k_new = min(int(seg) + 1, len(search) - 1)
+                if k_new != k:  # a new search point: let the association initialise afresh there
+                    self.pipeline.start_row(rp, init=init)
+                k = k_new
+                sh.target_model_m = search[k]
+                if el > self.p.anchor_timeout_s + self.p.anchor_search_s:
+                    self._abort("rtl", f"{what_abort} not confirmed after the search ({conf.n_seen} frames processed)")
+                    return False
+        sh.results = None
+        return True
+
     async def _settle_at(self, p_model) -> bool:
         """Hold `p_model` until the vehicle is within settle_tol_m of it or settle_s passed
         (False: the mission was aborted meanwhile)."""
@@ -714,38 +750,10 @@ class MissionController:
         self.set_phase(f"anchor row {rp.row}")
         self.monitor.set_vision_required(False)
         conf = AnchorConfirmation(self.p.anchor_frames)
-        sh.results = asyncio.Queue(maxsize=1)
         track = RowTrack(np.asarray(rp.start_m, float), np.asarray(rp.end_m, float), rp.yaw_deg, rp.gimbal_pitch_deg,
                          rp.speed_m_s)
-        t0 = time.monotonic()
-        search = [anchor, anchor - track.axis * self.p.anchor_search_m, anchor + track.axis * self.p.anchor_search_m,
-                  anchor]
-        k = 0
-        self._limiter.max_rate_m_s = 0.5
-        while not conf.confirmed:
-            if sh.abort is not None:
-                return False
-            try:
-                r = await asyncio.wait_for(sh.results.get(), 1.0)
-                conf.update(r)
-            except asyncio.TimeoutError:
-                pass
-            el = time.monotonic() - t0
-            if el > self.p.anchor_timeout_s:
-                if k == 0:
-                    self.event(f"bench end not confirmed in {self.p.anchor_timeout_s:g} s: bounded search "
-                               f"+-{self.p.anchor_search_m:g} m along the row", logging.WARNING)
-                seg = (el - self.p.anchor_timeout_s) / self.p.anchor_search_s * (len(search) - 1)
-                k_new = min(int(seg) + 1, len(search) - 1)
-                if k_new != k:  # a new search point: let the association initialise afresh there
-                    self.pipeline.start_row(rp, init=init)
-                k = k_new
-                sh.target_model_m = search[k]
-                if el > self.p.anchor_timeout_s + self.p.anchor_search_s:
-                    self._abort("rtl", f"row {rp.row}: bench end not confirmed after the search "
-                                       f"({conf.n_seen} frames processed)")
-                    return False
-        sh.results = None
+        if not await self._confirm_anchor(rp, anchor, conf, init, "bench end", f"row {rp.row}: bench end"):
+            return False
         self.event(f"anchor confirmed: bench end of row {rp.row} in {conf.count} frames, vision offset "
                    f"{np.round(self.offset_now(), 2).tolist()} m")
         # 3. settle on the anchor view point corrected by the vision offset (the offset low-pass has

@@ -300,35 +300,9 @@ class ReinspectionFlight:
         ctl.set_phase(f"anchor segment {seg.index + 1}")
         ctl.monitor.set_vision_required(False)
         conf = SegmentAnchorConfirmation(ctl.p.anchor_frames, seg.anchor_type, seg.anchor_benches)
-        sh.results = asyncio.Queue(maxsize=1)
-        axis = np.asarray(rp.end_m, float) - np.asarray(rp.start_m, float)
-        axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
-        search = [anchor, anchor - axis * ctl.p.anchor_search_m, anchor + axis * ctl.p.anchor_search_m, anchor]
-        t0, k = time.monotonic(), 0
-        ctl._limiter.max_rate_m_s = 0.5
-        while not conf.confirmed:
-            if sh.abort is not None:
-                return False
-            try:
-                conf.update(await asyncio.wait_for(sh.results.get(), 1.0))
-            except asyncio.TimeoutError:
-                pass
-            el = time.monotonic() - t0
-            if el > ctl.p.anchor_timeout_s:
-                if k == 0:
-                    ctl.event(f"segment {seg.index + 1}: {what} not confirmed in {ctl.p.anchor_timeout_s:g} s: "
-                              f"bounded search +-{ctl.p.anchor_search_m:g} m along the row", logging.WARNING)
-                k_new = min(int((el - ctl.p.anchor_timeout_s) / ctl.p.anchor_search_s * (len(search) - 1)) + 1,
-                            len(search) - 1)
-                if k_new != k:
-                    ctl.pipeline.start_row(rp, init=ap.init)
-                k = k_new
-                sh.target_model_m = search[k]
-                if el > ctl.p.anchor_timeout_s + ctl.p.anchor_search_s:
-                    ctl._abort("rtl", f"segment {seg.index + 1}: {what} of row {rp.row} not confirmed after the "
-                                      f"search ({conf.n_seen} frames processed)")
-                    return False
-        sh.results = None
+        if not await ctl._confirm_anchor(rp, anchor, conf, ap.init, f"segment {seg.index + 1}: {what}",
+                                         f"segment {seg.index + 1}: {what} of row {rp.row}"):
+            return False
         self._anchor_offset = ctl.offset_now().copy()
         self.anchors.append({"segment": seg.index, "row": seg.row, "anchor_type": seg.anchor_type,
                              "anchor_benches": list(seg.anchor_benches), "frames": conf.count})
