@@ -74,3 +74,22 @@ RUN_FOLDER_FILES = ("config.toml", "run.json", "events.log", "telemetry.csv", "d
 
 def missing_files(run: Path) -> list[str]:
     return [f for f in RUN_FOLDER_FILES if not (run / f).exists()]
+
+
+def uncovered_modules(run: Path) -> list[tuple[str, str]]:
+    """(module id, coverage status) of the inspected modules without a valid patch: what a coverage
+    assertion prints, so a failure in CI names the modules (row end? one column?) and not just a ratio."""
+    p = run / "coverage.geojson"
+    if not p.exists():
+        return [("?", "no coverage.geojson")]
+    feats = json.loads(p.read_text()).get("features", [])
+    return [(f["properties"].get("id", "?"), f["properties"].get("status", "?")) for f in feats
+            if f["properties"].get("status") != "ok"]
+
+
+def coverage_failure(run: Path, summary: dict) -> str:
+    """The message of a failed coverage assertion: summary figures, uncovered modules, event tail."""
+    keys = ("modules_total", "modules_with_valid_patch", "modules_with_verified_patch", "modules_with_wrong_patch",
+            "processing_fps", "detector_ms_median", "association_id_accuracy", "outcome")
+    ev = (run / "events.log").read_text()[-2500:] if (run / "events.log").exists() else ""
+    return (f"{ {k: summary.get(k) for k in keys} }\nuncovered: {uncovered_modules(run)}\nevents:\n{ev}")

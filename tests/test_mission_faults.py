@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.mission_helpers import missing_files, run_sim, short_mission
+from tests.mission_helpers import coverage_failure, missing_files, run_sim, short_mission
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -56,7 +56,7 @@ def test_fault_ends_safe_with_complete_run_folder(tmp_path, name):
     else:
         # the mission survives the faults: the row is finished and covered with the right ids
         assert s["outcome"] == "completed", s["outcome"]
-        assert s["modules_with_verified_patch"] >= 0.95 * s["modules_total"], s
+        assert s["modules_with_verified_patch"] >= 0.95 * s["modules_total"], coverage_failure(out, s)
         # no saved patch shows another module than it claims (the id accuracy over all frames also
         # counts the anchor phase before the confirmation, where a restarted search may fix ids)
         assert s["modules_with_wrong_patch"] == 0, s

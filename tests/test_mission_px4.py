@@ -17,7 +17,7 @@ import pytest
 
 from sitl.px4 import Px4Home, Px4Sitl, px4_available
 from tests.conftest import _pick_px4_instance
-from tests.mission_helpers import REPO, missing_files, short_mission
+from tests.mission_helpers import REPO, coverage_failure, missing_files, short_mission
 
 OK, WHY = px4_available()
 pytestmark = [pytest.mark.slow, pytest.mark.px4, pytest.mark.timeout(900),
@@ -46,8 +46,8 @@ def test_fly_short_mission_on_px4_sitl_with_sim_camera(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["landed"] is True, (s["outcome"], p.stdout[-2000:], p.stderr[-2000:])
     assert s["outcome"] == "completed", (s["outcome"], s["events_tail"])
-    assert s["coverage"] >= 0.99, s
-    assert s["modules_with_verified_patch"] >= 0.99 * s["modules_total"], s
+    assert s["coverage"] >= 0.99, coverage_failure(out, s)
+    assert s["modules_with_verified_patch"] >= 0.99 * s["modules_total"], coverage_failure(out, s)
     assert s["setpoint_rate_hz"] >= 19.0 and s["setpoint_gap_p99_s"] <= 0.1, s
     assert not missing_files(out), missing_files(out)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]

@@ -142,3 +142,96 @@ def test_seed_only_associator_ignores_a_bench_end_in_view(world):
     assert seed_association_from_pose(seed_only, a, _shifted(pose, 0.2 * plant.row_axis(1))) >= 4
     ok, bad = _score(plant, tf, seed_only.update(1, 1 / 3.0, dets, img, None))
     assert ok >= 4 and bad == 0, (ok, bad)
+
+
+class _GivenDetections:
+    """Detector stand-in for the pipeline test: returns the detections set for the next frame (the
+    thing under test is the pipeline's gap handling, not a detector)."""
+
+    name = "given"
+
+    def __init__(self):
+        self.next = None
+
+    def detect(self, image):
+        return self.next
+
+
+def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_at: int = 3,
+                           inits_after_gap: list | None = None):
+    """FramePipeline along row 1 from before its start at 0.28 m per frame and 3 fps, frames in `skip`
+    not delivered (a stall); returns (correct, wrong) ids over the frames after the gap."""
+    from inspector.estimation.localizer import LocalizerParams, TelemetrySample
+    from inspector.mission.inspection import FramePipeline, TelemetryHistory
+    from inspector.mission.planner import RowPlan
+
+    dt_s, step_m, n = 1.0 / 3.0, 0.28, 24
+    poses = scenes.flight_poses(plant, 1, -6.0, step_m, n, standoff_m=16)
+    axis = plant.row_axis(1)
+    hist = TelemetryHistory()
+    v_enu = axis * step_m / dt_s
+    for i in range(int(n * dt_s * 50) + 10):  # true velocity at 50 Hz (NED) for the dead reckoning
+        hist.add(TelemetrySample(100.0 + 0.02 * i, vn_m_s=float(v_enu[1]), ve_m_s=float(v_enu[0]),
+                                 vd_m_s=float(-v_enu[2])))
+    det = _GivenDetections()
+    pipe = FramePipeline(plant, cam, det, LocalizerParams())
+    pipe.tel_history = hist
+    pipe.reanchor_gap_factor = gap_factor
+    rp = RowPlan.__new__(RowPlan)
+    object.__setattr__(rp, "row", 1)
+    object.__setattr__(rp, "direction", 1)
+    pipe.start_row(rp, init="end")
+    rng = np.random.default_rng(3)
+    ok = bad = 0
+    from inspector.frames import Frame
+    from inspector.types import Detections
+
+    for k, pose in enumerate(poses):
+        if k in skip:
+            continue
+        tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+        img = scenes.render(plant, cam, pose, seed=k)
+        det.next = Detections(tuple(scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=0.03, n_false=1,
+                                                                 cam=cam)), {}, "given")
+        pipe.process(Frame(k, 100.0 + k * dt_s, img), hist.at(100.0 + k * dt_s), save_patches=False)
+        if k == confirm_at:
+            pipe.confirm_anchor()  # what the controller does once the bench end was seen in 3 frames
+        a = pipe.last_association
+        if k > max(skip.stop, 14) and a is not None:
+            o, b = _score(plant, tf, a)
+            ok, bad = ok + o, bad + b
+        if k == skip.stop and inits_after_gap is not None:
+            inits_after_gap.append(pipe.associator.p.init)
+    return ok, bad, pipe.n_reanchors
+
+
+def test_pipeline_reanchors_after_a_gap_of_three_frame_intervals(world):
+    """A 1.0 s stall at 3 fps (0.84 m flown: most of a column) is a long gap for the pipeline though
+    not above its absolute 1 s bound: the tracks are dropped and the ids re-seeded from the
+    dead-reckoned pose, and the ids after the gap are right. (In a fault flight the LK tracks carried
+    every id one column on over such a gap; this synthetic scene does not reproduce that, so the
+    test pins the rule: the regular frames never re-anchor, the gap does.)"""
+    plant, cam = world
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8)
+    assert n_re == 1
+    assert ok >= 100 and bad == 0, (ok, bad)
+    _, _, n_re_absolute_bound = _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=100.0)
+    assert n_re_absolute_bound == 0  # the old rule: 1.0 s is not above 1 s
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, range(0), gap_factor=1.8)
+    assert n_re == 0 and bad == 0 and ok >= 100, (ok, bad, n_re)
+
+
+def test_pipeline_gap_before_the_anchor_is_confirmed_restarts_from_the_bench_end(world):
+    """A frame gap while the anchor is still being confirmed (the bench end in view) gives a fresh
+    associator that initialises at the bench end as the row did, not a seed-only one that would wait
+    for a dead-reckoned seed (and hold the confirmation until the bounded search)."""
+    plant, cam = world
+    inits: list = []
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, range(2, 5), gap_factor=1.8, confirm_at=8,
+                                           inits_after_gap=inits)
+    assert inits == ["end"]
+    assert n_re == 0  # no dead-reckoned seed before the confirmation
+    assert ok >= 100 and bad == 0, (ok, bad)
+    inits = []
+    _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8, confirm_at=3, inits_after_gap=inits)
+    assert inits == ["none"]  # after it: seed-only

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from tests.mission_helpers import missing_files, run_sim, short_mission
+from tests.mission_helpers import coverage_failure, missing_files, run_sim, short_mission
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -22,9 +22,9 @@ def test_short_mission_closed_loop_meets_acceptance(tmp_path):
     assert not missing_files(out), missing_files(out)
     assert s["landed"] is True, s["outcome"]
     assert s["outcome"] == "completed"
-    assert s["coverage"] >= 0.99, s
+    assert s["coverage"] >= 0.99, coverage_failure(out, s)
     # every counted patch shows the module it claims (checked against the renderer's truth)
-    assert s["modules_with_verified_patch"] >= 0.99 * s["modules_total"], s
+    assert s["modules_with_verified_patch"] >= 0.99 * s["modules_total"], coverage_failure(out, s)
     assert s["association_id_accuracy"] >= 0.9, s
     assert s["standoff_rms_m"] <= 0.3, s
     assert s["view_angle_err_p95_deg"] <= 3.0, s

@@ -656,6 +656,7 @@ class MissionController:
                     self._abort("rtl", f"{what_abort} not confirmed after the search ({conf.n_seen} frames processed)")
                     return False
         sh.results = None
+        self.pipeline.confirm_anchor()
         return True
 
     async def _settle_at(self, p_model) -> bool:
@@ -759,6 +760,10 @@ class MissionController:
         # 3. settle on the anchor view point corrected by the vision offset (the offset low-pass has
         #    only just started: without this the first metres of the row are flown at the GNSS standoff)
         self.set_phase(f"anchor row {rp.row} settle")
+        # the confirmed anchor column is in view while settling: its patches count from here (the
+        # first column leaves the image within a few frames of the row start; under CPU load those
+        # were the only frames it had)
+        sh.save_patches = True
         t_set = time.monotonic()
         if not await self._settle_at(anchor):
             return False

@@ -240,12 +240,19 @@ class FramePipeline:
         self.anchor_params = mission_anchor_params(getattr(detector, "name", ""))
         self.reanchor_rejected_n = 4  # this many rejected PnP poses in a row drop the tracks [-]
         self._n_rejected = 0
-        self.reanchor_gap_s = 1.0  # frame gaps longer than this may reset the tracks [s]
+        # frame gaps longer than reanchor_gap_factor x the typical frame interval (or reanchor_gap_s)
+        # may reset the tracks: a 1.0 s application stall at 3 fps moved the camera 0.83 columns and
+        # the tracks carried every id one column on, while the absolute 1 s bound let it pass
+        self.reanchor_gap_s = 1.0  # [s]
+        self.reanchor_gap_factor = 1.8  # [-]
+        self._frame_dt_s: float | None = None  # typical frame interval (running median of recent ones) [s]
+        self._recent_dt_s: list[float] = []
         self.reanchor_move_cols = 0.35  # ... when the camera moved more than this many columns [-]
         self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
         self.n_reanchors = 0
         self._assoc_params: AssociationParams | None = None
         self._anchored = False  # the association had ids in this row (an anchor was seen)
+        self.anchor_confirmed = False  # the controller confirmed the row's anchor (`confirm_anchor`)
         self._ref: tuple[float, Pose] | None = None  # (t_s, filtered pose) of the last accepted PnP frame
         self._last_t_s: float | None = None
         # optional replacement of `process` (frame, tel, save_patches) -> FrameResult; the re-inspection
@@ -258,9 +265,12 @@ class FramePipeline:
         self._assoc_params = AssociationParams(direction=rp.direction, init=init)
         self.associator = self._new_associator(self._assoc_params)
         self._anchored = False
+        self.anchor_confirmed = False
         self._last_t_s = None
         self._ref = None
         self._n_rejected = 0
+        self._recent_dt_s = []
+        self._frame_dt_s = None
         self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
 
         def assoc(frame, t_s, dets, image, pred):
@@ -271,18 +281,41 @@ class FramePipeline:
         self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc)
         self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
 
+    def confirm_anchor(self) -> None:
+        """The controller confirmed the row's anchor: from now on dropped tracks are re-seeded only
+        from the dead-reckoned pose (`_drop_tracks`)."""
+        self.anchor_confirmed = True
+
     def _drop_tracks(self) -> None:
-        """A fresh associator after the anchor, seeded only from the dead-reckoned pose
-        (`seed_association_from_pose`, in `process`). It must not initialise itself: at gaps the
+        """A fresh associator. After the anchor is confirmed it is seeded only from the dead-reckoned
+        pose (`seed_association_from_pose`, in `process`) and must not initialise itself: at gaps the
         associator's gap initialisation gave one line ids two columns off on rendered PPA1 frames,
         and a bench end a few metres into the row (the end column cut by a missed detection on both
         lines) gave every id one column off in a fault flight, while the dead-reckoned pose is good
-        to a fraction of a column after a few seconds without frames."""
-        self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="none"))
+        to a fraction of a column after a few seconds without frames. Before that (a frame gap while
+        the anchor is being confirmed) it initialises as the row did: the bench end is in view, and a
+        seed-only associator would leave the confirmation waiting for the bounded search (12 s in a
+        PX4 flight under load)."""
+        init = "none" if self.anchor_confirmed else self._assoc_params.init
+        self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init=init))
         self._n_rejected = 0
 
     def _new_associator(self, params: AssociationParams) -> Associator:
         return Associator(self.plant, self.cam, self.row, params, anchor_params=self.anchor_params)
+
+    def long_gap_s(self) -> float:
+        """Frame gaps longer than this may drop the tracks [s]: `reanchor_gap_factor` x the typical
+        frame interval, at most `reanchor_gap_s` (that bound alone before the interval is known)."""
+        if self._frame_dt_s is None:
+            return self.reanchor_gap_s
+        return min(self.reanchor_gap_s, self.reanchor_gap_factor * self._frame_dt_s)
+
+    def _note_frame_interval(self, dt_s: float) -> None:
+        """Keep the typical frame interval: the median of the last 15 (a stall is one outlier)."""
+        self._recent_dt_s.append(dt_s)
+        del self._recent_dt_s[:-15]
+        if len(self._recent_dt_s) >= 3:
+            self._frame_dt_s = float(np.median(self._recent_dt_s))
 
     def _moved_since(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """ENU displacement of the vehicle from t0 to t1 integrated from the telemetry velocity [m]."""
@@ -318,7 +351,10 @@ class FramePipeline:
         note = ""
         gap_s = frame.t_s - self._last_t_s if self._last_t_s is not None else 0.0
         self._last_t_s = frame.t_s
-        if self._anchored and self.associator.initialised and gap_s > self.reanchor_gap_s:
+        long_gap = gap_s > self.long_gap_s()
+        if gap_s > 0.0:
+            self._note_frame_interval(gap_s)
+        if self._anchored and self.associator.initialised and long_gap:
             moved = self._moved_since(frame.t_s - gap_s, frame.t_s)
             if moved is None or float(np.linalg.norm(moved[:2])) > self.reanchor_move_cols * self._col_m:
                 # the LK tracks cannot bridge this (on the periodic rows they would carry the ids to the
@@ -350,7 +386,7 @@ class FramePipeline:
                         note = (f"{self._n_rejected} PnP poses in a row rejected and {wrong}/{len(common)} ids "
                                 f"disagree with the dead-reckoned pose: ids replaced ({len(assign)} modules)")
                     self._n_rejected = 0
-        elif a is not None and self._anchored and est.pose is not None:
+        elif a is not None and self._anchored and self.anchor_confirmed and est.pose is not None:
             # tracking lost after the anchor: ids from the model projected with the pose dead-reckoned
             # from the last accepted vision pose (GNSS velocity; immune to GNSS position jumps)
             pose, how = est.pose, "filter"
