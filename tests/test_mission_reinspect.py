@@ -98,6 +98,11 @@ def test_reinspection_flight_closeups_verified(tmp_path):
     ev = (out / "events.log").read_text()
     assert "segment 1 anchor confirmed: bench_gap 0/1 of row 1" in ev
     assert ev.index("anchor confirmed") < ev.index("close-up 1-1-0-2: saved")
+    # the row check at the anchor (gimbal steeply down) kept row 1, and the pass ids are right
+    chk = ri["row_checks"][0]
+    assert chk["frames"] >= 1 and chk["shift"] == 0, chk
+    assert "segment 1 row check: row 1 confirmed" in ev
+    assert s["association_id_accuracy"] >= 0.99, s["association_id_accuracy"]
     # distances reported: flown (telemetry) and the plans
     assert math.isfinite(ri["flown_distance_m"]) and ri["flown_distance_m"] > 0.5 * ri["plan_distance_m"]
     assert ri["full_row_plan_distance_m"] > 0
@@ -106,3 +111,68 @@ def test_reinspection_flight_closeups_verified(tmp_path):
 
     rplan = read_reinspection(out / "plan.geojson")
     assert rplan.targets == TARGETS and rplan.segments[0].anchor_benches == (0, 1)
+
+
+def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7, check_pitch_deg: float = -88.0,
+                     seed: int = 3):
+    """A PPA2-like plant (rows 7.45 m apart, 2 portrait lines), the camera `back_m` in front of `row`
+    at the pass attitude (frame A) and then pitched steeply down from the same spot (frame B, the
+    check frame); the anchor association labels row ``row - wrong_by`` with the ids of `row`."""
+    from inspector.camera import camera_rotation_from_gimbal, h20t_wide_1080p, project_points
+    from inspector.types import Pose
+
+    spec = LayoutSpec(benches_cols=((12, 12, 12),) * n_rows, lines_per_bench=2, row_pitch_m=7.45,
+                      bench_gap_m=1.2, azimuth_deg=180.0)
+    plant = generate_layout(spec, "rowcheck", (14.0, 50.0, 300.0))
+    cam = h20t_wide_1080p()
+    rng = np.random.default_rng(seed)
+    rc = plant.centers_m[np.asarray(plant.row_modules(row))]
+    pos = np.array([rc[:, 0].mean(), rc[:, 1].mean() - back_m, rc[:, 2].mean() + 12.8])
+    r_a, r_b = camera_rotation_from_gimbal(0.0, -59.0), camera_rotation_from_gimbal(0.0, check_pitch_deg)
+    seen = row - wrong_by
+    idx = np.asarray(plant.row_modules(seen))
+    uv, depth = project_points(cam, Pose(r_a, pos), plant.centers_m[idx])
+    ok = (depth > 0) & (uv[:, 0] > 0) & (uv[:, 0] < cam.width) & (uv[:, 1] > 0) & (uv[:, 1] < cam.height)
+    ids = ["-".join([str(row)] + plant.ids[i].split("-")[1:]) for i in idx[ok]]
+    px = uv[ok] + rng.normal(0.0, 0.5, (int(ok.sum()), 2))
+    wld = plant.centers_m[[plant.index(m) for m in ids]]
+    uvb, db = project_points(cam, Pose(r_b, pos), plant.centers_m)
+    vis = (db > 0) & (uvb[:, 0] > 0) & (uvb[:, 0] < cam.width) & (uvb[:, 1] > 0) & (uvb[:, 1] < cam.height)
+    keep = vis & (rng.random(len(vis)) > 0.2)  # 80 % recall, as the U-Net on PPA2
+    dets = uvb[keep] + rng.normal(0.0, 1.0, (int(keep.sum()), 2))
+    return plant, cam, pos, r_a, r_b, ids, px, wld, dets
+
+
+def _decide(plant, cam, row, r_a, r_b, ids, px, wld, dets, tel_err_deg: float = 0.8):
+    from scipy.spatial.transform import Rotation
+
+    from inspector.mission.reinspect_flight import RowCheck
+
+    # the telemetry attitude is off by tel_err_deg (the same gimbal error in both frames)
+    err = Rotation.from_euler("zx", [tel_err_deg, 0.5 * tel_err_deg], degrees=True).as_matrix()
+    chk = RowCheck(plant, cam, row)
+    hyps = [chk.scored(h, chk.score(chk.moved_pose(h, err @ r_a, err @ r_b, np.zeros(3)), dets))
+            for h in chk.hypotheses(ids, px, wld, err @ r_a)]
+    return chk.decide(hyps), {h.shift: round(h.score, 3) for h in hyps}
+
+
+@pytest.mark.parametrize("wrong_by, back_m", [(1, 12.7), (0, 12.7), (0, 2.7), (-1, 2.7)])
+def test_row_check_finds_the_row_from_the_plant_edge(wrong_by, back_m):
+    # PPA2 in the sim (seed 2): GNSS + model error 5.0 m across a 7.45 m row pitch, the segment
+    # anchored on the gap of row 0 and every id was one row off; from the plant's front row the steep
+    # check frame holds the ground in front of row 0, where a wrong labelling predicts modules (the
+    # drone 5 m short of the 7.7 m planned pass point: 12.7 m), or row 0, which a labelling one row
+    # back leaves without a model row (5 m past it: 2.7 m)
+    plant, cam, pos, r_a, r_b, ids, px, wld, dets = _row_check_scene(3, 1, wrong_by, back_m)
+    best, scores = _decide(plant, cam, 1, r_a, r_b, ids, px, wld, dets)
+    assert best is not None and best.shift == -wrong_by, scores
+    # the corrected pose is the camera's, within half a module width (0.8 deg attitude error traded)
+    assert np.linalg.norm(best.pose.position_m - pos) < 0.5
+    assert scores[-wrong_by] > 0.7
+
+
+def test_row_check_keeps_the_association_without_an_edge_in_view():
+    # the middle of a wide plant: every labelling explains the check frame alike, nothing changes
+    plant, cam, pos, r_a, r_b, ids, px, wld, dets = _row_check_scene(9, 5, 1)
+    best, scores = _decide(plant, cam, 5, r_a, r_b, ids, px, wld, dets)
+    assert best is not None and best.shift == 0, scores
