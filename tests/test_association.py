@@ -1,5 +1,7 @@
 """Association with the plant model on synthetic flights with neighbouring rows in view."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,8 +15,11 @@ def world():
 
 
 def fly(plant, cam, start_m, n, direction=1, drop_p=0.04, n_false=2, shift_at=None, use_pose=False,
-        init="any", seed=3, step_m=0.33):
-    """Run the associator along row 1; score every associated detection against truth."""
+        init="any", seed=3, step_m=0.33, hide_line=None):
+    """Run the associator along row 1; score every associated detection against truth.
+
+    hide_line : (line, frames) - that line of row 1 is not detected in those frames (out of view:
+        a fixed camera pitched up by an overshoot) [-]"""
     poses = scenes.flight_poses(plant, 1, start_m, step_m, n, standoff_m=16, wobble_deg=0.5, direction=direction)
     assoc = Associator(plant, cam, 1, AssociationParams(direction=direction, init=init))
     rng = np.random.default_rng(seed)
@@ -24,6 +29,11 @@ def fly(plant, cam, start_m, n, direction=1, drop_p=0.04, n_false=2, shift_at=No
             assoc.shift_ids(1)
         tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
         img = scenes.render(plant, cam, pose, seed=k)
+        if hide_line is not None and k in hide_line[1]:
+            keep = np.array([not (plant.modules[i].row == 1 and int(plant.ids[i].split("-")[2]) == hide_line[0])
+                             for i in tf.visible_idx], bool)
+            tf = dataclasses.replace(tf, visible_idx=tf.visible_idx[keep], visible_px=tf.visible_px[keep],
+                                     partial_idx=tf.partial_idx[:0], partial_px=[])
         dets = scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=drop_p, n_false=n_false, cam=cam)
         a = assoc.update(k, k / 3.0, dets, img, pose if use_pose else None)
         centres = tf.visible_px.mean(axis=1)
@@ -46,6 +56,15 @@ def fly(plant, cam, start_m, n, direction=1, drop_p=0.04, n_false=2, shift_at=No
         out["frames"].append((tf, a))
     out["repairs"] = assoc.n_repairs
     return out
+
+
+def _ids_by_line(a) -> dict[int, int]:
+    """Associated detections per row line in one frame's Association."""
+    n: dict[int, int] = {}
+    for ad in a.detections:
+        if ad.module_id is not None:
+            n[ad.line] = n.get(ad.line, 0) + 1
+    return n
 
 
 def _correct(r):
@@ -226,3 +245,18 @@ def test_gap_start_with_the_module_next_to_the_gap_missed_on_one_line(world, dro
         n_row = sum(1 for d in keep if plant.module(true_id(d)).row == 1)
         assert len(labelled) >= 0.9 * n_row, (start_m, len(labelled), n_row)
         assert all(m == t for m, t in labelled), (start_m, [p for p in labelled if p[0] != p[1]][:4])
+
+
+@pytest.mark.parametrize("line", [0, 1])
+def test_a_line_that_left_the_view_gets_its_ids_back(world, line):
+    """A PX4 flight under load overshot the anchor view point and its fixed camera lost the top line
+    of the row for a few frames; the tracks of that line died and the associator went on with one
+    line for the whole row (10 of 20 modules without a patch). A line seen again is seeded from the
+    tracked line one module height across, and its ids are right."""
+    plant, cam = world
+    hidden = range(6, 14)  # longer than the tracks survive unseen
+    r = fly(plant, cam, -8.0, 30, hide_line=(line, hidden))
+    assert _correct(r) >= 0.999, r["bad_frames"]
+    for k in range(hidden.stop + 1, 30):
+        n = _ids_by_line(r["frames"][k][1])
+        assert n.get(line, 0) >= 4, (k, n)  # the hidden line has its ids again a frame after it is back

@@ -235,3 +235,17 @@ def test_pipeline_gap_before_the_anchor_is_confirmed_restarts_from_the_bench_end
     inits = []
     _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8, confirm_at=3, inits_after_gap=inits)
     assert inits == ["none"]  # after it: seed-only
+
+
+def test_offset_gate_allows_for_a_gnss_jump_but_is_not_broken_by_a_spurious_one():
+    from inspector.mission.inspection import offset_plausible
+
+    bound = 6.0
+    assert offset_plausible([1.0, 2.0, -1.0], [0, 0, 0], bound)
+    assert not offset_plausible([6.0, 2.0, 0.0], [0, 0, 0], bound)  # 6.3 m: wrong row / association
+    # a real 5 m jump moved the measured offset by -5 m: allowed for
+    assert offset_plausible([-4.0, 2.0, -1.0], [5.0, 0.0, 0.0], bound)
+    # a spurious 5 m "jump" (latency of the streams under a hard acceleration) must not reject a
+    # consistent 2.2 m offset
+    assert offset_plausible([-0.8, 1.9, -0.9], [-4.0, 2.5, 0.0], bound)
+    assert not offset_plausible([7.0, 0.0, 0.0], [3.0, 0.0, 0.0], bound)  # neither within the bound

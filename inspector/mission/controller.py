@@ -41,7 +41,8 @@ from inspector.estimation.localizer import TelemetrySample
 from inspector.mission.guidance import (GuidanceParams, OffsetEstimator, RateLimiter, RowFollower, RowTrack,
                                         make_setpoint)
 from inspector.mission.inspection import (AnchorConfirmation, FlightStats, FramePipeline, FrameResult,
-                                          RowGeometryMetrics, TelemetryHistory, camera_position_from_telemetry)
+                                          RowGeometryMetrics, TelemetryHistory, camera_position_from_telemetry,
+                                          offset_plausible)
 from inspector.mission.planner import Plan, RowPlan
 from inspector.mission.safety import Action, SafetyMonitor, SafetyParams, VehicleSnapshot, Watchdog
 
@@ -56,6 +57,8 @@ class ControllerParams:
     takeoff_alt_m : take-off height above home before offboard (at least the first anchor's
         height is used when higher) [m]
     transit_tol_m : arrival tolerance at a transit target (in the vehicle frame) [m]
+    arrive_speed_m_s, arrive_s : at the anchor view point the vehicle must also have slowed below
+        this ground speed (waited for at most arrive_s) before the anchor is confirmed [m/s, s]
     anchor_frames : consecutive frames confirming the bench end [-]
     anchor_timeout_s : time at the anchor view point before the search starts [s]
     anchor_search_m : bounded search: +- this far along the row axis [m]
@@ -82,6 +85,8 @@ class ControllerParams:
     ready_timeout_s: float = 60.0
     takeoff_alt_m: float = 5.0
     transit_tol_m: float = 0.8
+    arrive_speed_m_s: float = 0.4
+    arrive_s: float = 6.0
     anchor_frames: int = 3
     anchor_timeout_s: float = 12.0
     anchor_search_m: float = 4.0
@@ -389,12 +394,14 @@ class MissionController:
             plausible = False
             if est.status == "pnp" and est.pose is not None and r.cam_vehicle_m is not None:
                 meas = est.pose.position_m - r.cam_vehicle_m
-                plausible = bool(np.linalg.norm(meas + self.gnss_jump_m) <= self.p.max_offset_m)
+                plausible = offset_plausible(meas, self.gnss_jump_m, self.p.max_offset_m)
                 if not plausible:
                     self._implausible += 1
                     if self._implausible in (1, 10, 100):
+                        jump = float(np.linalg.norm(self.gnss_jump_m))
                         self.event(f"vision pose implies an offset of {np.linalg.norm(meas):.1f} m from GNSS "
-                                   f"(> {self.p.max_offset_m:g} m): ignored (wrong row or association?)",
+                                   f"({np.linalg.norm(meas + self.gnss_jump_m):.1f} m after its {jump:.1f} m jump; "
+                                   f"> {self.p.max_offset_m:g} m): ignored (wrong row or association?)",
                                    logging.WARNING)
             r = dataclasses.replace(r, plausible=plausible)
             if plausible:
@@ -622,6 +629,29 @@ class MissionController:
         return await self._wait(lambda: self._vehicle_dist_to(self.sh.target_model_m) < (tol_m or self.p.transit_tol_m),
                                 timeout, what)
 
+    def _speed_m_s(self) -> float:
+        """The vehicle's ground speed from its telemetry velocity (inf when unknown) [m/s]."""
+        L = self.vehicle.latest
+        v = math.hypot(L.vn_m_s, L.ve_m_s)
+        return v if math.isfinite(v) else math.inf
+
+    async def _arrive(self, p_model, speed_m_s: float, what: str) -> bool:
+        """`_goto` and then wait (at most arrive_s) until the vehicle has stopped there: speed under
+        arrive_speed_m_s within transit_tol_m. A PX4 SITL vehicle went through the anchor view point
+        at transit speed and overshot it by 3 m, taking the row's top line out of its fixed camera's
+        view while the anchor was being confirmed."""
+        if not await self._goto(p_model, speed_m_s, what):
+            return False
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < self.p.arrive_s:
+            if self.sh.abort is not None:
+                return False
+            if self._speed_m_s() < self.p.arrive_speed_m_s and \
+                    self._vehicle_dist_to(self.sh.target_model_m) < self.p.transit_tol_m:
+                return True
+            await asyncio.sleep(0.05)
+        return True
+
     async def _confirm_anchor(self, rp: RowPlan, anchor_m, conf, init: str, what: str, what_abort: str) -> bool:
         """Feed processed frames to `conf` (AnchorConfirmation-like) until it confirms; after
         anchor_timeout_s search +- anchor_search_m along the row (the association restarted with
@@ -743,7 +773,7 @@ class MissionController:
             if not await self._goto(np.array([cur[0], cur[1], anchor[2]]), self.cfg.planner.transit_speed_m_s,
                                     "climb to transit height"):
                 return False
-        if not await self._goto(anchor, self.cfg.planner.transit_speed_m_s, f"anchor view point of row {rp.row}"):
+        if not await self._arrive(anchor, self.cfg.planner.transit_speed_m_s, f"anchor view point of row {rp.row}"):
             return False
         # 2. anchor confirmation: bench end seen where expected for N frames, else search, else abort
         init = "end" if rp.anchor_type == "bench_end" else "any"

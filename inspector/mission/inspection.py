@@ -421,8 +421,8 @@ class FramePipeline:
             bench_end = bool(a.anchors.bench_end)
             pose = est.pose
             plausible = pose is not None and (cam_vehicle is None or
-                                              float(np.linalg.norm(pose.position_m - cam_vehicle + self.gnss_jump_m))
-                                              <= self.max_offset_m)
+                                              offset_plausible(pose.position_m - cam_vehicle, self.gnss_jump_m,
+                                                               self.max_offset_m))
             if save_patches and self.patch_store is not None and plausible and est.status in ("pnp", "predicted"):
                 thermal_dn = getattr(frame, "thermal_dn", None) if self.thermal is not None else None
                 pose_th = self.thermal_pose(pose, frame) if thermal_dn is not None else None
@@ -463,6 +463,25 @@ class FramePipeline:
                            a.status if a is not None else "none", written, cam_vehicle,
                            (t1 - t0) * 1e3, (t2 - t0) * 1e3, note=note, thermal_written=thermal_written,
                            gaps=tuple((g.bench_a, g.bench_b) for g in a.anchors.gaps) if a is not None else ())
+
+
+def offset_plausible(offset_m: np.ndarray, gnss_jump_m: np.ndarray, max_offset_m: float) -> bool:
+    """Is a vision pose plausible against GNSS: the implied model-vs-GNSS offset (vision position
+    minus GNSS camera position, ENU) within `max_offset_m`, either as measured or after allowing for
+    the GNSS jump the controller detected (a jump moves the measured offset by minus the jump).
+
+    Either suffices: on PX4 SITL a hard transit acceleration made the jump detector report a few
+    metres (position and velocity streams of different latency), and adding that alone to a 2.2 m
+    offset rejected every pose of the anchor phase.
+
+    Parameters
+    ----------
+    offset_m : (3,) vision minus GNSS camera position [m]
+    gnss_jump_m : (3,) GNSS jump not yet absorbed (`MissionController._gnss_jump_check`) [m]
+    max_offset_m : the bound [m]
+    """
+    off = np.asarray(offset_m, float)
+    return bool(min(np.linalg.norm(off), np.linalg.norm(off + np.asarray(gnss_jump_m, float))) <= max_offset_m)
 
 
 def seed_association_from_pose(associator: Associator, association, pose: Pose, max_frac: float = 0.3,

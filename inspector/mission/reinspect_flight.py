@@ -413,13 +413,14 @@ class ReinspectionFlight:
     run_dir : run folder (plan.geojson is rewritten with the re-inspection features; closeups.csv)
     """
 
-    def __init__(self, rplan: ReinspectionPlan, plant, run_dir: Path, row_check_pitch_deg: float = -88.0,
-                 row_check_frames: int = 4) -> None:
-        if not -90.0 <= row_check_pitch_deg <= 0.0 or row_check_frames < 0:
-            raise InspectorError(f"ReinspectionFlight: row_check_pitch_deg {row_check_pitch_deg} must be in "
-                                 f"[-90, 0], row_check_frames {row_check_frames} >= 0 (0: no row check)")
+    def __init__(self, rplan: ReinspectionPlan, plant, run_dir: Path,
+                 row_check_tilts_deg: tuple[float, ...] = (-13.0, 13.0), row_check_frames: int = 3) -> None:
+        if any(abs(t) > 45.0 for t in row_check_tilts_deg) or row_check_frames < 0:
+            raise InspectorError(f"ReinspectionFlight: row_check_tilts_deg {row_check_tilts_deg} must be within "
+                                 f"+-45 deg, row_check_frames {row_check_frames} >= 0 (0: no row check)")
         self.rplan, self.plant = rplan, plant
-        self.row_check_pitch_deg, self.row_check_frames = float(row_check_pitch_deg), int(row_check_frames)
+        self.row_check_tilts_deg = tuple(float(t) for t in row_check_tilts_deg)
+        self.row_check_frames = int(row_check_frames) if self.row_check_tilts_deg else 0
         self.row_checks: list[dict] = []  # per segment: frames, scores per shift, shift applied
         self.run_dir = Path(run_dir)
         self.records: dict[str, CloseupRecord] = {}
@@ -525,10 +526,12 @@ class ReinspectionFlight:
         """Which row the anchor association labelled (`RowCheck`), from the anchor view point at rest.
 
         Frame A: the last associated frame with an accepted PnP pose; its correspondences give a pose
-        per row labelling (this row, the neighbours). Then the gimbal pitches to `row_check_pitch_deg`
-        (steeply down: the ground under and in front of the drone, where a plant edge shows), the
-        association frozen (`CloseupFrames`, detector only), and `row_check_frames` frames score every
-        labelling against the whole plant. The gimbal returns to the pass pitch, and the association
+        per row labelling (this row, the neighbours). Then the gimbal pitches by each of
+        `row_check_tilts_deg` from the pass pitch (down: the ground in front of the nearer rows; up:
+        the rows beyond and the ground past them; the plant's edges show there), the association frozen
+        (`CloseupFrames`, detector only), and `row_check_frames` frames at each pitch score every
+        labelling against the whole plant. (At -88 deg the U-Net finds no PPA2 module at all; at the
+        pass pitch -59 deg the edges lie just outside the image.) The gimbal returns to the pass pitch, and the association
         restarts seeded from the chosen labelling's pose (the tilt moved the image under the tracks),
         with the vision offset it implies. An offset beyond `max_offset_m` (the GNSS + model budget,
         there to keep a neighbouring row out) is allowed from then on, with 1.5 m of margin: the row is
@@ -559,28 +562,32 @@ class ReinspectionFlight:
             return True
         hook = pipe.frame_hook = CloseupFrames(pipe, ctl.offset_now())
         n, last = 0, -1
+        pitches = [min(0.0, max(-90.0, rp.gimbal_pitch_deg + t)) for t in self.row_check_tilts_deg]
         try:
-            await self._attitude(ctl, rp.yaw_deg, self.row_check_pitch_deg)
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 10.0 and n < self.row_check_frames:
-                if sh.abort is not None:
-                    return False
-                sh.target_model_m = np.asarray(rp.anchor_view_m, float)
-                await asyncio.sleep(0.05)
-                fr = hook.last
-                if fr is None or fr[0] == last:
-                    continue
-                last = fr[0]
-                _, t_s, dets, tel = fr
-                if tel is None or not abs(tel.gimbal_pitch_deg - self.row_check_pitch_deg) <= 1.0:
-                    continue  # the gimbal is still moving
-                r_tel_b = pipe.localizer.telemetry_to_model(tel)[2]
-                moved = ctl.tel_hist.displacement_enu_m(r.t_s, t_s)
-                if r_tel_b is None or moved is None:
-                    continue
-                centers = [d.center_px for d in dets.modules]
-                hyps = [chk.scored(h, chk.score(chk.moved_pose(h, r_tel_a, r_tel_b, moved), centers)) for h in hyps]
-                n += 1
+            for pitch in pitches:
+                await self._attitude(ctl, rp.yaw_deg, pitch)
+                t0, n_here = time.monotonic(), 0
+                while time.monotonic() - t0 < 8.0 and n_here < self.row_check_frames:
+                    if sh.abort is not None:
+                        return False
+                    sh.target_model_m = np.asarray(rp.anchor_view_m, float)
+                    await asyncio.sleep(0.05)
+                    fr = hook.last
+                    if fr is None or fr[0] == last:
+                        continue
+                    last = fr[0]
+                    _, t_s, dets, tel = fr
+                    if tel is None or not abs(tel.gimbal_pitch_deg - pitch) <= 1.0:
+                        continue  # the gimbal is still moving
+                    r_tel_b = pipe.localizer.telemetry_to_model(tel)[2]
+                    moved = ctl.tel_hist.displacement_enu_m(r.t_s, t_s)
+                    if r_tel_b is None or moved is None:
+                        continue
+                    centers = [d.center_px for d in dets.modules]
+                    hyps = [chk.scored(h, chk.score(chk.moved_pose(h, r_tel_a, r_tel_b, moved), centers))
+                            for h in hyps]
+                    n_here += 1
+                n += n_here
             await self._attitude(ctl, rp.yaw_deg, rp.gimbal_pitch_deg)
             t0 = time.monotonic()
             while time.monotonic() - t0 < 10.0:  # back at the pass pitch before the association restarts
@@ -599,11 +606,11 @@ class ReinspectionFlight:
         scores = ", ".join(f"{h.shift:+d}: {h.score:.2f}" for h in hyps)
         if best.shift:
             ctl.event(f"{what}: the association labelled row {rp.row - best.shift} as row {rp.row} (scores per "
-                      f"row shift {scores}, {n} frames at gimbal pitch {self.row_check_pitch_deg:g} deg): ids moved "
+                      f"row shift {scores}, {n} frames at gimbal pitch {pitches} deg): ids moved "
                       f"{best.shift:+d} row, vision offset corrected", logging.WARNING)
         else:
             ctl.event(f"{what}: row {rp.row} confirmed (scores per row shift {scores}, {n} frames at gimbal pitch "
-                      f"{self.row_check_pitch_deg:g} deg)" if n else f"{what}: no check frame; association kept",
+                      f"{pitches} deg)" if n else f"{what}: no check frame; association kept",
                       logging.INFO if n else logging.WARNING)
         # restart the association seeded from the chosen labelling's pose (dead-reckoned from frame A)
         pipe.start_row(rp, init="none")

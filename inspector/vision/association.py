@@ -430,6 +430,12 @@ class Associator:
                         t = int(track_of[m])
                         if t in self.track_k and self.track_k[t][0] == lmap[li]:
                             seeds_by_line[li].append((i, self.track_k[t][1]))
+                if any(seeds_by_line.values()) and not all(seeds_by_line.values()):
+                    # a line without a tracked module (it left the view long enough for its tracks
+                    # to die, or all its tracks were lost) is seeded from a tracked line one module
+                    # height across, as at a gap initialisation; without this the row was flown
+                    # on one line to its end
+                    seeds_by_line = _seed_lines_across(s, group_i, seeds_by_line)
             else:
                 seeds_by_line = self._init_seeds(s, group_i, lmap, anchors, predicted_pose)
                 if any(seeds_by_line.values()):
