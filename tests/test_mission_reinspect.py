@@ -113,11 +113,12 @@ def test_reinspection_flight_closeups_verified(tmp_path):
     assert rplan.targets == TARGETS and rplan.segments[0].anchor_benches == (0, 1)
 
 
-def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7, check_pitch_deg: float = -88.0,
-                     seed: int = 3):
+def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7,
+                     check_pitches_deg: tuple[float, ...] = (-72.0, -46.0), seed: int = 3):
     """A PPA2-like plant (rows 7.45 m apart, 2 portrait lines), the camera `back_m` in front of `row`
-    at the pass attitude (frame A) and then pitched steeply down from the same spot (frame B, the
-    check frame); the anchor association labels row ``row - wrong_by`` with the ids of `row`."""
+    at the pass attitude (frame A, pitch -59 deg) and then pitched down and up from the same spot
+    (the check frames, as the flight's default tilts of -13/+13 deg); the anchor association labels
+    row ``row - wrong_by`` with the ids of `row`. Check detections: 80 % recall, 1 px noise."""
     from inspector.camera import camera_rotation_from_gimbal, h20t_wide_1080p, project_points
     from inspector.types import Pose
 
@@ -128,7 +129,7 @@ def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7,
     rng = np.random.default_rng(seed)
     rc = plant.centers_m[np.asarray(plant.row_modules(row))]
     pos = np.array([rc[:, 0].mean(), rc[:, 1].mean() - back_m, rc[:, 2].mean() + 12.8])
-    r_a, r_b = camera_rotation_from_gimbal(0.0, -59.0), camera_rotation_from_gimbal(0.0, check_pitch_deg)
+    r_a = camera_rotation_from_gimbal(0.0, -59.0)
     seen = row - wrong_by
     idx = np.asarray(plant.row_modules(seen))
     uv, depth = project_points(cam, Pose(r_a, pos), plant.centers_m[idx])
@@ -136,23 +137,27 @@ def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7,
     ids = ["-".join([str(row)] + plant.ids[i].split("-")[1:]) for i in idx[ok]]
     px = uv[ok] + rng.normal(0.0, 0.5, (int(ok.sum()), 2))
     wld = plant.centers_m[[plant.index(m) for m in ids]]
-    uvb, db = project_points(cam, Pose(r_b, pos), plant.centers_m)
-    vis = (db > 0) & (uvb[:, 0] > 0) & (uvb[:, 0] < cam.width) & (uvb[:, 1] > 0) & (uvb[:, 1] < cam.height)
-    keep = vis & (rng.random(len(vis)) > 0.2)  # 80 % recall, as the U-Net on PPA2
-    dets = uvb[keep] + rng.normal(0.0, 1.0, (int(keep.sum()), 2))
-    return plant, cam, pos, r_a, r_b, ids, px, wld, dets
+    checks = []
+    for pitch in check_pitches_deg:
+        r_b = camera_rotation_from_gimbal(0.0, pitch)
+        uvb, db = project_points(cam, Pose(r_b, pos), plant.centers_m)
+        vis = (db > 0) & (uvb[:, 0] > 0) & (uvb[:, 0] < cam.width) & (uvb[:, 1] > 0) & (uvb[:, 1] < cam.height)
+        keep = vis & (rng.random(len(vis)) > 0.2)  # 80 % recall, as the U-Net on PPA2
+        checks.append((r_b, uvb[keep] + rng.normal(0.0, 1.0, (int(keep.sum()), 2))))
+    return plant, cam, pos, r_a, ids, px, wld, checks
 
 
-def _decide(plant, cam, row, r_a, r_b, ids, px, wld, dets, tel_err_deg: float = 0.8):
+def _decide(plant, cam, row, r_a, ids, px, wld, checks, tel_err_deg: float = 0.8):
     from scipy.spatial.transform import Rotation
 
     from inspector.mission.reinspect_flight import RowCheck
 
-    # the telemetry attitude is off by tel_err_deg (the same gimbal error in both frames)
+    # the telemetry attitude is off by tel_err_deg (the same gimbal error in every frame)
     err = Rotation.from_euler("zx", [tel_err_deg, 0.5 * tel_err_deg], degrees=True).as_matrix()
     chk = RowCheck(plant, cam, row)
-    hyps = [chk.scored(h, chk.score(chk.moved_pose(h, err @ r_a, err @ r_b, np.zeros(3)), dets))
-            for h in chk.hypotheses(ids, px, wld, err @ r_a)]
+    hyps = chk.hypotheses(ids, px, wld, err @ r_a)
+    for r_b, dets in checks:
+        hyps = [chk.scored(h, chk.score(chk.moved_pose(h, err @ r_a, err @ r_b, np.zeros(3)), dets)) for h in hyps]
     return chk.decide(hyps), {h.shift: round(h.score, 3) for h in hyps}
 
 
@@ -163,8 +168,8 @@ def test_row_check_finds_the_row_from_the_plant_edge(wrong_by, back_m):
     # check frame holds the ground in front of row 0, where a wrong labelling predicts modules (the
     # drone 5 m short of the 7.7 m planned pass point: 12.7 m), or row 0, which a labelling one row
     # back leaves without a model row (5 m past it: 2.7 m)
-    plant, cam, pos, r_a, r_b, ids, px, wld, dets = _row_check_scene(3, 1, wrong_by, back_m)
-    best, scores = _decide(plant, cam, 1, r_a, r_b, ids, px, wld, dets)
+    plant, cam, pos, r_a, ids, px, wld, checks = _row_check_scene(3, 1, wrong_by, back_m)
+    best, scores = _decide(plant, cam, 1, r_a, ids, px, wld, checks)
     assert best is not None and best.shift == -wrong_by, scores
     # the corrected pose is the camera's, within half a module width (0.8 deg attitude error traded)
     assert np.linalg.norm(best.pose.position_m - pos) < 0.5
@@ -173,6 +178,54 @@ def test_row_check_finds_the_row_from_the_plant_edge(wrong_by, back_m):
 
 def test_row_check_keeps_the_association_without_an_edge_in_view():
     # the middle of a wide plant: every labelling explains the check frame alike, nothing changes
-    plant, cam, pos, r_a, r_b, ids, px, wld, dets = _row_check_scene(9, 5, 1)
-    best, scores = _decide(plant, cam, 5, r_a, r_b, ids, px, wld, dets)
+    plant, cam, pos, r_a, ids, px, wld, checks = _row_check_scene(9, 5, 1)
+    best, scores = _decide(plant, cam, 5, r_a, ids, px, wld, checks)
     assert best is not None and best.shift == 0, scores
+
+
+def test_row_check_decision_rule():
+    from inspector.mission.reinspect_flight import RowCheck, RowHypothesis
+    from inspector.types import Pose
+
+    plant, cam, *_ = _row_check_scene(3, 1, 0)
+    chk = RowCheck(plant, cam, 1)
+    p = Pose(np.eye(3), np.zeros(3))
+
+    def h(shift, hit, expl, n=100):  # n predicted and n detected
+        return RowHypothesis(shift, p, np.zeros(3), n, hit, n, expl)
+
+    # the PPA2 flight's scores (seed 2, ids one row off): 0.83 against 0.72 -> moved
+    assert chk.decide([h(-1, 83, 83), h(0, 72, 72), h(1, 52, 52)]).shift == -1
+    # a small gain, or one that leaves most of the mismatches, keeps the association
+    assert chk.decide([h(-1, 75, 75), h(0, 72, 72)]).shift == 0
+    assert chk.decide([h(-1, 46, 46), h(0, 40, 40)]).shift == 0  # 0.54 / 0.60 of the misses
+    assert chk.decide([h(-1, 90, 90), h(0, 90, 90)]).shift == 0  # a tie (no edge in view)
+    assert chk.decide([h(1, 90, 90)]) is None  # no hypothesis for the association as it is
+    with pytest.raises(Exception, match="shifts"):
+        RowCheck(plant, cam, 1, shifts=(1,))
+
+
+def _rect_detection(cx, cy, w, h):
+    from inspector.types import ModuleDetection
+
+    c = np.array([[cx - w / 2, cy - h / 2], [cx + w / 2, cy - h / 2], [cx + w / 2, cy + h / 2], [cx - w / 2, cy + h / 2]])
+    return ModuleDetection(c, np.array([cx, cy]), (float(w), float(h)), 0.0, 0.9)
+
+
+def test_closeup_detection_skips_fragments_of_the_module():
+    # PPA2 close-ups at 6 m (U-Net, lighter benches): the projected module 220x430 px; a 133x105 px
+    # fragment lies nearer its projected centre than the whole module's detection
+    from inspector.mission.reinspect_flight import closeup_detection
+    from inspector.types import Detections
+
+    proj = np.array([[914.0, 340.0], [1138.0, 340.0], [1138.0, 778.0], [914.0, 778.0]])  # centre (1026, 559)
+    frag = _rect_detection(1030.0, 600.0, 133.0, 105.0)
+    whole = _rect_detection(1046.0, 575.0, 231.0, 445.0)  # 26 px off, 5 % larger
+    neighbour = _rect_detection(1026.0 + 240.0, 559.0, 225.0, 435.0)
+    dets = Detections((frag, neighbour, whole), {}, "unet")
+    assert closeup_detection(dets, proj) == 2
+    assert closeup_detection(Detections((frag, neighbour), {}, "unet"), proj) is None  # no patch this frame
+    assert closeup_detection(Detections((), {}, "unet"), proj) is None
+    # a detection of the right size but more than half a module width away is another module
+    assert closeup_detection(Detections((_rect_detection(1026.0 + 120.0, 559.0, 225.0, 435.0),), {}, "unet"),
+                             proj) is None

@@ -116,17 +116,18 @@ class CloseupFrames:
     frame: a relative move, immune to the GNSS position's drift), with the gimbal attitude; without a
     verified pose or velocities it is the GNSS camera position + the frozen vision offset. During a
     hold (``hold`` set and past its settling time) the module of the plan is cut from the frame: the
-    held pose projects the module; the detection whose
-    centre is nearest to the projection (within `match_frac` of the projected module size) gives the
-    corners; `module_patch` + `PatchStore.offer` store it under the plan's module id, and every saved
+    held pose projects the module; among the detections of about its projected size (each side
+    within `size_tol`, `closeup_detection`) the one whose centre is nearest to the projection (within
+    `match_frac` of the projected module size) gives the corners; `module_patch` + `PatchStore.offer` store it under the plan's module id, and every saved
     patch goes to `CloseupHold.offer`. detections.jsonl and poses.csv (the held pose as "kalman")
     get their lines, the flight folder its frame and truth, as in `FramePipeline.process`.
     """
 
-    def __init__(self, pipeline, offset_m: np.ndarray, match_frac: float = 0.5, start=None) -> None:
+    def __init__(self, pipeline, offset_m: np.ndarray, match_frac: float = 0.5, start=None,
+                 size_tol: float = 0.35) -> None:
         self.pipe = pipeline
         self.offset_m = np.asarray(offset_m, float).reshape(3)
-        self.match_frac = float(match_frac)
+        self.match_frac, self.size_tol = float(match_frac), float(size_tol)
         self.hold: CloseupHold | None = None
         self.t0_mono = 0.0  # monotonic clock of the frame time base (FrameResult.t_s) at hold start
         self.best: tuple | None = None  # (frame, quality) of the patch that completed the hold
@@ -175,12 +176,8 @@ class CloseupFrames:
             m = p.plant.modules[mi]
             uv, depth = project_points(p.cam, pose, p.plant.corners_m[mi])
             if (depth > 0).all():
-                c = uv.mean(axis=0)
-                size = min(np.linalg.norm(uv[1] - uv[0]), np.linalg.norm(uv[3] - uv[0]))
-                centers = np.array([np.asarray(d.center_px, float) for d in dets.modules])
-                dist = np.linalg.norm(centers - c, axis=1)
-                k = int(np.argmin(dist))
-                if dist[k] <= self.match_frac * size:
+                k = closeup_detection(dets, uv, self.match_frac, self.size_tol)
+                if k is not None:
                     ids[k] = mid
                     st = hold.state(frame.t_s)
                     if save_patches and st == "holding" and p.patch_store is not None:
@@ -259,7 +256,8 @@ class RowCheck:
     `hypotheses` builds, from the anchor frame's correspondences, the pose of each labelling shifted
     by `shifts` rows; `score` counts, on a check frame (a steep gimbal pitch from the same spot), how
     well every plant module projected with a hypothesis' pose matches the detections and vice versa;
-    `decide` returns the shift to apply (0 unless another labelling scores `min_gain` better).
+    `decide` returns the shift to apply: 0 unless another labelling scores `min_gain` better and
+    leaves at most `max_miss_ratio` of the mismatches (1 - score) of the association as it is.
 
     Parameters
     ----------
@@ -268,19 +266,24 @@ class RowCheck:
         predicted modules; match_frac : a match lies within this fraction of the projected module's
         shorter side [-]; min_points : correspondences needed for a PnP pose [-]
     min_gain : score advantage needed to change the labelling [-]
+    max_miss_ratio : and the mismatches it may leave, relative to the current labelling's [-]. Measured
+        on PPA2 (U-Net, 6 check frames at -72/-46 deg, seed 2, the ids one row off): 0.83 against 0.72,
+        i.e. 0.61 of the mismatches; synthetic tests 0.45-0.5; without an edge in view, equal scores.
     """
 
     def __init__(self, plant, cam, row: int, shifts: tuple[int, ...] = (-1, 0, 1), margin_frac: float = 0.03,
-                 match_frac: float = 0.5, min_points: int = 6, min_gain: float = 0.15) -> None:
+                 match_frac: float = 0.5, min_points: int = 6, min_gain: float = 0.05,
+                 max_miss_ratio: float = 0.75) -> None:
         if 0 not in shifts:
             raise InspectorError(f"RowCheck: shifts {shifts} must contain 0 (the association as it is)")
-        if not 0.0 < match_frac <= 1.0 or min_gain <= 0.0:
-            raise InspectorError(f"RowCheck: match_frac {match_frac} must be in (0, 1], min_gain {min_gain} > 0")
+        if not 0.0 < match_frac <= 1.0 or min_gain <= 0.0 or not 0.0 < max_miss_ratio < 1.0:
+            raise InspectorError(f"RowCheck: match_frac {match_frac} must be in (0, 1], min_gain {min_gain} > 0, "
+                                 f"max_miss_ratio {max_miss_ratio} in (0, 1)")
         self.plant, self.cam, self.row = plant, cam, int(row)
         rows = set(int(r) for r in plant.row_ids())
         self.shifts = tuple(int(k) for k in shifts if int(row) + int(k) in rows)
         self.margin_frac, self.match_frac = float(margin_frac), float(match_frac)
-        self.min_points, self.min_gain = int(min_points), float(min_gain)
+        self.min_points, self.min_gain, self.max_miss_ratio = int(min_points), float(min_gain), float(max_miss_ratio)
         self._ids = set(plant.ids)
 
     def _moved(self, module_id: str, shift: int) -> str | None:
@@ -371,7 +374,39 @@ class RowCheck:
         if cur is None:
             return None
         best = max(hyps, key=lambda h: h.score)
-        return best if best.shift != 0 and best.score >= cur.score + self.min_gain else cur
+        if best.shift == 0 or best.score < cur.score + self.min_gain:
+            return cur
+        return best if 1.0 - best.score <= self.max_miss_ratio * (1.0 - cur.score) else cur
+
+
+def closeup_detection(dets: Detections, module_px: np.ndarray, match_frac: float = 0.5,
+                      size_tol: float = 0.35) -> int | None:
+    """Index of the detection that shows the close-up's module, projected at `module_px` (4, 2) with
+    the held pose; None if none qualifies.
+
+    A detection qualifies when its shorter and longer sides are within `size_tol` (relative) of the
+    projected module's, and its centre within `match_frac` of the projected shorter side from the
+    projected centre; the nearest qualifying one is taken. Measured on PPA2 (U-Net, 6 m, the lighter
+    benches 3/4): with the held pose 0.03-0.16 m off, the nearest detection was a fragment of the
+    module (33x61 to 160x100 px against 220x430 px) in 4 of 5 close-ups, 43-87 px from the module's
+    centre, and its patch was cut there.
+    """
+    uv = np.asarray(module_px, float).reshape(4, 2)
+    if not dets.modules:
+        return None
+    c = uv.mean(axis=0)
+    sides = [0.5 * (np.linalg.norm(uv[1] - uv[0]) + np.linalg.norm(uv[2] - uv[3])),
+             0.5 * (np.linalg.norm(uv[3] - uv[0]) + np.linalg.norm(uv[2] - uv[1]))]
+    lo, hi = min(sides), max(sides)
+    best, best_d = None, math.inf
+    for i, d in enumerate(dets.modules):
+        w, h = (float(v) for v in d.size_px)
+        if not (abs(min(w, h) / lo - 1.0) <= size_tol and abs(max(w, h) / hi - 1.0) <= size_tol):
+            continue
+        dist = float(np.linalg.norm(np.asarray(d.center_px, float) - c))
+        if dist <= match_frac * lo and dist < best_d:
+            best, best_d = i, dist
+    return best
 
 
 def position_with_attitude(cam, r_world_from_cam: np.ndarray, image_px: np.ndarray, world_m: np.ndarray) -> np.ndarray | None:
@@ -562,7 +597,7 @@ class ReinspectionFlight:
             return True
         hook = pipe.frame_hook = CloseupFrames(pipe, ctl.offset_now())
         n, last = 0, -1
-        pitches = [min(0.0, max(-90.0, rp.gimbal_pitch_deg + t)) for t in self.row_check_tilts_deg]
+        pitches = [round(min(0.0, max(-90.0, rp.gimbal_pitch_deg + t)), 1) for t in self.row_check_tilts_deg]
         try:
             for pitch in pitches:
                 await self._attitude(ctl, rp.yaw_deg, pitch)
@@ -605,7 +640,7 @@ class ReinspectionFlight:
         rec["shift"] = best.shift
         scores = ", ".join(f"{h.shift:+d}: {h.score:.2f}" for h in hyps)
         if best.shift:
-            ctl.event(f"{what}: the association labelled row {rp.row - best.shift} as row {rp.row} (scores per "
+            ctl.event(f"{what}: the association labelled row {rp.row + best.shift} as row {rp.row} (scores per "
                       f"row shift {scores}, {n} frames at gimbal pitch {pitches} deg): ids moved "
                       f"{best.shift:+d} row, vision offset corrected", logging.WARNING)
         else:
