@@ -226,6 +226,10 @@ def test_closeup_detection_skips_fragments_of_the_module():
     assert closeup_detection(dets, proj) == 2
     assert closeup_detection(Detections((frag, neighbour), {}, "unet"), proj) is None  # no patch this frame
     assert closeup_detection(Detections((), {}, "unet"), proj) is None
+    # a truncated detection (PPA2: 281x370 px, aspect 1.32 against 1.97) does not qualify either
+    trunc = _rect_detection(1026.0 + 10.0, 559.0 + 40.0, 281.0, 370.0)
+    assert closeup_detection(Detections((trunc,), {}, "unet"), proj) is None
+    assert closeup_detection(Detections((trunc, whole), {}, "unet"), proj) == 1
     # a detection of the right size but more than half a module width away is another module
     assert closeup_detection(Detections((_rect_detection(1026.0 + 120.0, 559.0, 225.0, 435.0),), {}, "unet"),
                              proj) is None

@@ -124,10 +124,10 @@ class CloseupFrames:
     """
 
     def __init__(self, pipeline, offset_m: np.ndarray, match_frac: float = 0.5, start=None,
-                 size_tol: float = 0.35) -> None:
+                 size_tol: float = 0.35, aspect_tol: float = 0.12) -> None:
         self.pipe = pipeline
         self.offset_m = np.asarray(offset_m, float).reshape(3)
-        self.match_frac, self.size_tol = float(match_frac), float(size_tol)
+        self.match_frac, self.size_tol, self.aspect_tol = float(match_frac), float(size_tol), float(aspect_tol)
         self.hold: CloseupHold | None = None
         self.t0_mono = 0.0  # monotonic clock of the frame time base (FrameResult.t_s) at hold start
         self.best: tuple | None = None  # (frame, quality) of the patch that completed the hold
@@ -176,7 +176,7 @@ class CloseupFrames:
             m = p.plant.modules[mi]
             uv, depth = project_points(p.cam, pose, p.plant.corners_m[mi])
             if (depth > 0).all():
-                k = closeup_detection(dets, uv, self.match_frac, self.size_tol)
+                k = closeup_detection(dets, uv, self.match_frac, self.size_tol, self.aspect_tol)
                 if k is not None:
                     ids[k] = mid
                     st = hold.state(frame.t_s)
@@ -380,16 +380,18 @@ class RowCheck:
 
 
 def closeup_detection(dets: Detections, module_px: np.ndarray, match_frac: float = 0.5,
-                      size_tol: float = 0.35) -> int | None:
+                      size_tol: float = 0.35, aspect_tol: float = 0.12) -> int | None:
     """Index of the detection that shows the close-up's module, projected at `module_px` (4, 2) with
     the held pose; None if none qualifies.
 
     A detection qualifies when its shorter and longer sides are within `size_tol` (relative) of the
-    projected module's, and its centre within `match_frac` of the projected shorter side from the
-    projected centre; the nearest qualifying one is taken. Measured on PPA2 (U-Net, 6 m, the lighter
-    benches 3/4): with the held pose 0.03-0.16 m off, the nearest detection was a fragment of the
-    module (33x61 to 160x100 px against 220x430 px) in 4 of 5 close-ups, 43-87 px from the module's
-    centre, and its patch was cut there.
+    projected module's, its aspect ratio (long / short) within `aspect_tol` of the projected one, and
+    its centre within `match_frac` of the projected shorter side from the projected centre; the
+    nearest qualifying one is taken. Measured on PPA2 (U-Net, 6 m, the lighter benches 3/4): the
+    nearest detection was a fragment of the module (33x61 to 160x100 px against 220x430 px) in 4 of 5
+    close-ups, 43-87 px from the module's centre, and its patch was cut there; with the size rule
+    alone, 2 of 10 were cut from truncated detections (281x370 and 240x379 px: aspect 1.32 and 1.58
+    against 1.97; the whole ones 1.82-1.96 against 1.91-1.97).
     """
     uv = np.asarray(module_px, float).reshape(4, 2)
     if not dets.modules:
@@ -400,8 +402,10 @@ def closeup_detection(dets: Detections, module_px: np.ndarray, match_frac: float
     lo, hi = min(sides), max(sides)
     best, best_d = None, math.inf
     for i, d in enumerate(dets.modules):
-        w, h = (float(v) for v in d.size_px)
-        if not (abs(min(w, h) / lo - 1.0) <= size_tol and abs(max(w, h) / hi - 1.0) <= size_tol):
+        w, h = sorted(float(v) for v in d.size_px)
+        if not (abs(w / lo - 1.0) <= size_tol and abs(h / hi - 1.0) <= size_tol):
+            continue
+        if not (w > 0 and abs((h / w) / (hi / lo) - 1.0) <= aspect_tol):
             continue
         dist = float(np.linalg.norm(np.asarray(d.center_px, float) - c))
         if dist <= match_frac * lo and dist < best_d:
