@@ -44,6 +44,7 @@ from inspector.mission.inspection import (AnchorConfirmation, FlightStats, Frame
                                           RowGeometryMetrics, TelemetryHistory, camera_position_from_telemetry,
                                           offset_plausible)
 from inspector.mission.planner import Plan, RowPlan
+from inspector.mission.row_check import AnchorRowCheck
 from inspector.mission.safety import Action, SafetyMonitor, SafetyParams, VehicleSnapshot, Watchdog
 
 log = logging.getLogger("inspector.mission")
@@ -79,6 +80,15 @@ class ControllerParams:
     offboard_reentries : times the controller re-enters offboard after the autopilot switched to
         HOLD while the mission was running (the link and GNSS being fine again) [-]
     mode_change_s : the autopilot must report a mode other than OFFBOARD this long [s]
+    row_check_frames : the row check after each row's anchor confirmation
+        (`inspector.mission.row_check.AnchorRowCheck`): check frames per gimbal tilt; 0 turns the
+        check off [-]
+    row_check_tilts_deg : gimbal pitch offsets from the pass pitch of the check frames (down: the
+        ground before the nearer rows, up: the rows beyond and the ground past them), each within
+        +-45 [deg]
+    row_check_min_gain : another row labelling replaces the association when it scores this much
+        better [-] ...
+    row_check_max_miss_ratio : ... and leaves at most this fraction of its mismatches [-]
     """
 
     connect_timeout_s: float = 30.0
@@ -103,6 +113,10 @@ class ControllerParams:
     gnss_jump_tau_s: float = 60.0
     offboard_reentries: int = 3
     mode_change_s: float = 1.0
+    row_check_frames: int = 3
+    row_check_tilts_deg: tuple[float, ...] = (-13.0, 13.0)
+    row_check_min_gain: float = 0.05
+    row_check_max_miss_ratio: float = 0.75
 
 
 OFFBOARD_PHASES = ("transit", "anchor", "inspect", "row")
@@ -224,6 +238,13 @@ class MissionController:
         pipeline.tel_history = self.tel_hist
         # a re-inspection plan (inspector.mission.reinspect_flight.ReinspectionFlight) flies the rows as its segments
         self.reinspection = None
+        if params.row_check_frames < 0:
+            raise InspectorError(f"ControllerParams.row_check_frames = {params.row_check_frames} must be >= 0 "
+                                 f"(0: no row check)")
+        self._row_check = (AnchorRowCheck(plant, params.row_check_tilts_deg, params.row_check_frames,
+                                          params.row_check_min_gain, params.row_check_max_miss_ratio)
+                           if params.row_check_frames else None)
+        self.row_checks: list[dict] = []  # per row: frames, scores per row shift, shift applied, duration_s
 
     # ------------------------------------------------------------------ helpers
     def now(self) -> float:
@@ -787,6 +808,19 @@ class MissionController:
             return False
         self.event(f"anchor confirmed: bench end of row {rp.row} in {conf.count} frames, vision offset "
                    f"{np.round(self.offset_now(), 2).tolist()} m")
+        # the row check: which row the anchor association labelled (GNSS + model error across the rows
+        # above half the row pitch anchors on the neighbouring row, and the anchor frame cannot tell)
+        if self._row_check is not None:
+            self.set_phase(f"anchor row {rp.row} row check")
+            # at rest on the anchor view point first (patches off: the ids are not checked yet). Measured on
+            # the short plant, seed 2: checked while the vehicle still moved to the offset-corrected view
+            # point (3 m back), the up-tilted frame held every row and the labellings tied (0.89 / 0.89)
+            if not await self._settle_at(anchor):
+                return False
+            rec = {"row": rp.row}
+            self.row_checks.append(rec)
+            if not await self._row_check.run(self, rp, f"row {rp.row} row check", rec):
+                return False
         # 3. settle on the anchor view point corrected by the vision offset (the offset low-pass has
         #    only just started: without this the first metres of the row are flown at the GNSS standoff)
         self.set_phase(f"anchor row {rp.row} settle")
@@ -1091,6 +1125,8 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
             extra = thermal_summary(thermal.store.close(), ids, thermal)
         if ctl.reinspection is not None:
             extra = {**(extra or {}), **ctl.reinspection.finish()}
+        else:
+            extra = {**(extra or {}), "row_checks": ctl.row_checks}
         summary = build_summary(result, len(ids), done, mr.cfg.mission.coverage_threshold, mr.faults,
                                 mr.detector_name, extra)
         if mr.notes:
