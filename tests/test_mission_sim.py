@@ -32,6 +32,9 @@ def test_short_mission_closed_loop_meets_acceptance(tmp_path):
     assert s["setpoint_gap_p99_s"] <= 0.1, s
     # the model is offset by 2 m and GNSS is biased: without vision the standoff would be off
     assert s["standoff_rms_gnss_only_m"] > 2.0 * s["standoff_rms_m"], s
+    # the row check at the anchor kept the (right) row: the normal mission is not shifted
+    assert [(c["row"], c["shift"]) for c in s["row_checks"]] == [(1, 0)], s["row_checks"]
+    assert s["row_checks"][0]["frames"] >= 2, s["row_checks"]
     assert rc == 0
     cov = json.loads((out / "coverage.geojson").read_text())
     assert len(cov["features"]) == s["modules_total"]
