@@ -815,7 +815,7 @@ class MissionController:
             # at rest on the anchor view point first (patches off: the ids are not checked yet). Measured on
             # the short plant, seed 2: checked while the vehicle still moved to the offset-corrected view
             # point (3 m back), the up-tilted frame held every row and the labellings tied (0.89 / 0.89)
-            if not await self._settle_at(anchor):
+            if not self._fixed_mount and not await self._settle_at(anchor):
                 return False
             rec = {"row": rp.row}
             self.row_checks.append(rec)
