@@ -150,7 +150,7 @@ def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7,
 def _decide(plant, cam, row, r_a, ids, px, wld, checks, tel_err_deg: float = 0.8):
     from scipy.spatial.transform import Rotation
 
-    from inspector.mission.reinspect_flight import RowCheck
+    from inspector.mission.row_check import RowCheck
 
     # the telemetry attitude is off by tel_err_deg (the same gimbal error in every frame)
     err = Rotation.from_euler("zx", [tel_err_deg, 0.5 * tel_err_deg], degrees=True).as_matrix()
@@ -184,7 +184,7 @@ def test_row_check_keeps_the_association_without_an_edge_in_view():
 
 
 def test_row_check_decision_rule():
-    from inspector.mission.reinspect_flight import RowCheck, RowHypothesis
+    from inspector.mission.row_check import RowCheck, RowHypothesis
     from inspector.types import Pose
 
     plant, cam, *_ = _row_check_scene(3, 1, 0)

@@ -337,6 +337,18 @@ class FramePipeline:
             return None
         return Pose(pose.r_world_from_cam, pose.position_m + (d if dt > 0 else -d))
 
+    def record_flight_frame(self, frame) -> None:
+        """The frame into the run's own flight folder (replayable), with the simulator's truth of it
+        when it has one; nothing without a flight folder."""
+        if self.flight is None:
+            return
+        self.flight.add_frame(frame.index, frame.t_s, frame.image)
+        tr = frame.truth
+        if tr is not None:
+            self.flight.add_truth_pose(frame.index, frame.t_s, tr.pose_model)
+            self.flight.add_visible(frame.index, tr.visible_ids, tr.visible_corners_px)
+            self.flight.add_gaps(frame.index, tr.gaps)
+
     def process(self, frame, tel: TelemetrySample | None, save_patches: bool) -> FrameResult:
         """Run the whole per-frame chain on one Frame (inspector.frames.Frame)."""
         if self.frame_hook is not None:
@@ -450,13 +462,7 @@ class FramePipeline:
                 self.run.pose(frame.index, frame.t_s, est.pose, "kalman", est.eps_r_px, est.n_points)
             if est.pose_pnp is not None:
                 self.run.pose(frame.index, frame.t_s, est.pose_pnp, "pnp", est.eps_r_px, est.n_points)
-        if self.flight is not None:
-            self.flight.add_frame(frame.index, frame.t_s, img)
-            tr = frame.truth
-            if tr is not None:
-                self.flight.add_truth_pose(frame.index, frame.t_s, tr.pose_model)
-                self.flight.add_visible(frame.index, tr.visible_ids, tr.visible_corners_px)
-                self.flight.add_gaps(frame.index, tr.gaps)
+        self.record_flight_frame(frame)
         self.n_frames += 1
         t2 = time.perf_counter()
         return FrameResult(frame.index, frame.t_s, est, len(dets.modules), n_assoc, bench_end,

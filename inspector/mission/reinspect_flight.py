@@ -47,8 +47,7 @@ from inspector.mission.guidance import RowTrack
 from inspector.mission.inspection import AnchorConfirmation, FrameResult, RowGeometryMetrics
 from inspector.mission.reinspection import (CloseupHold, CloseupPlan, Hold, ReinspectionPlan, SegmentPlan,
                                             segment_association_params, segment_legs, write_reinspection)
-from inspector.mission.row_check import (AnchorRowCheck, RowCheck, RowHypothesis,  # noqa: F401 (re-exported)
-                                         position_with_attitude, set_attitude)
+from inspector.mission.row_check import AnchorRowCheck, position_with_attitude, set_attitude
 from inspector.types import Detections, Pose
 from inspector.vision.patches import module_patch
 
@@ -202,13 +201,7 @@ class CloseupFrames:
                              extra={"status": "frozen", "reason": est.reason, "association": "frozen"})
             if pose is not None:
                 p.run.pose(frame.index, frame.t_s, pose, "kalman", math.nan, 0)
-        if p.flight is not None:
-            p.flight.add_frame(frame.index, frame.t_s, img)
-            tr = frame.truth
-            if tr is not None:
-                p.flight.add_truth_pose(frame.index, frame.t_s, tr.pose_model)
-                p.flight.add_visible(frame.index, tr.visible_ids, tr.visible_corners_px)
-                p.flight.add_gaps(frame.index, tr.gaps)
+        p.record_flight_frame(frame)
         p.n_frames += 1
         t2 = time.perf_counter()
         return FrameResult(frame.index, frame.t_s, est, len(dets.modules), sum(1 for i in ids if i), False, "frozen",
