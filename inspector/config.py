@@ -403,7 +403,12 @@ class DetectorSection:
     """[detector]: PV module detection (paper section "CNN-Based PV Module Detection Methods")."""
 
     method: Literal["unet", "yolo", "edge"] = opt("unet", "detector used in flight and by default in replay")
-    unet_input: tuple[int, int] = opt((480, 270), "U-Net input size (width, height) [px]", min=16)
+    unet_input_width: int | Literal["auto"] = opt(
+        480, "U-Net input width [px]: a multiple of 16 in [160, 1920] (16:9 content, height padded to "
+             "a multiple of 16; 480 = the training size), or \"auto\" = the smallest of 480, 640, 800, 960 "
+             "at which 90 % of the inspected row's modules in view are expected >= 12 net px on their "
+             "short side (weights/MODEL_CARD.md \"Input size\"). Used by replay and "
+             "`python -m inspector.train.evaluate`; the flight (sim/fly) still runs the manifest's 480")
     unet_threshold: float = opt(0.8, "U-Net mask threshold [-]", min=0.0, max=1.0)
     yolo_input: int = opt(640, "YOLOv8n-seg letterbox size [px] (a multiple of 32)", min=32)
     yolo_score: float = opt(0.8, "YOLO score threshold [-]", min=0.0, max=1.0)
@@ -415,6 +420,9 @@ class DetectorSection:
     def problems(self) -> Iterator[tuple[str, str]]:
         if self.yolo_input % 32:
             yield "yolo_input", "must be a multiple of 32"
+        w = self.unet_input_width
+        if w != "auto" and (w % 16 or not 160 <= w <= 1920):
+            yield "unet_input_width", "must be a multiple of 16 in [160, 1920] or \"auto\""
 
 
 @dataclass(frozen=True, slots=True)

@@ -59,6 +59,9 @@ class ReplayOptions:
         are used (None = the defaults of inspector.config, i.e. the paper's parameters)
     weights_dir : folder with manifest.toml and the ONNX files (None = config / default weights/)
     threads : onnxruntime threads of the CNN detectors
+    unet_width : U-Net input width [px] (a multiple of 16) or "auto" (from the module size seen
+        from the GNSS track's typical position, `inspector.vision.unet.auto_unet_width`); None = the
+        config's detector.unet_input_width
     """
 
     detector: str = "truth"
@@ -74,6 +77,7 @@ class ReplayOptions:
     config: Path | None = None
     weights_dir: Path | None = None
     threads: int = 2
+    unet_width: int | str | None = None
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -88,6 +92,13 @@ class ReplayOptions:
             raise ConfigError(f"replay: max_frames = {self.max_frames} must be >= 1")
         if self.threads < 1:
             raise ConfigError(f"replay: threads = {self.threads} must be >= 1")
+        if self.unet_width is not None and self.unet_width != "auto":
+            from inspector.vision.unet import unet_sizes
+
+            try:
+                unet_sizes(self.unet_width)
+            except ConfigError as e:
+                raise ConfigError(f"replay: --unet-width {self.unet_width!r}: {e}") from None
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -294,12 +305,63 @@ def weights_available(name: str, weights_dir: Path | None = None) -> tuple[bool,
         return False, str(e)
 
 
+def typical_view_position(plant, row: int, positions_m: np.ndarray) -> np.ndarray:
+    """The camera position (plant frame) of median distance to the inspected row's nearest
+    module among `positions_m` (N, 3): the flight's typical view of the row, not the approach
+    from beyond its end that a first frame may be."""
+    c = plant.centers_m[plant.row_modules(row)]
+    p = np.asarray(positions_m, float).reshape(-1, 3)
+    d = np.linalg.norm(p[:, None, :] - c[None, :, :], axis=2).min(axis=1)
+    return p[int(np.argsort(d, kind="stable")[len(d) // 2])]
+
+
+def row_view_short_px(flight, plant, row: int, cam: CameraModel,
+                      in_span: np.ndarray | None = None) -> float | None:
+    """Expected module short side [px] of `row` in the images of `cam`, seen from the GNSS
+    track's `typical_view_position` (telemetry samples `in_span`, default all); None without GNSS."""
+    from inspector.vision.unet import view_short_side_px
+
+    tel = flight.telemetry
+    if not len(tel):
+        return None
+    sel = np.ones(len(tel.t_s), bool) if in_span is None else np.asarray(in_span, bool)
+    lla = np.stack([np.asarray(tel[c], float)[sel] for c in ("lon_deg", "lat_deg", "alt_m")])
+    ok = np.isfinite(lla).all(axis=0)
+    if not ok.any():
+        return None
+    pos = np.asarray(plant.frame.to_enu(*lla[:, ok]), float).reshape(-1, 3)
+    return view_short_side_px(cam, typical_view_position(plant, row, pos), plant.corners_m[plant.row_modules(row)])
+
+
+def unet_width_for(options: ReplayOptions, det_section, cam: CameraModel,
+                   short_side_px: float | None) -> tuple[int, str]:
+    """(U-Net input width, how it was chosen) from --unet-width, else detector.unet_input_width.
+
+    `short_side_px`: the inspected row's module short side expected in the detector's images
+    (`row_view_short_px`), needed for "auto"; `cam` is the camera of those images.
+    """
+    from inspector.vision.unet import MIN_SHORT_SIDE_NET_PX, auto_unet_width, net_scale
+
+    want = options.unet_width if options.unet_width is not None else det_section.unet_input_width
+    if want != "auto":
+        return int(want), "fixed"
+    if short_side_px is None:
+        raise ConfigError("replay: U-Net width \"auto\" needs GNSS positions (telemetry.csv)")
+    wh = (cam.width, cam.height)
+    w = auto_unet_width(short_side_px, wh)
+    return w, (f"auto: module short side {short_side_px:.1f} px -> {short_side_px * net_scale(w, wh):.1f} "
+               f"net px at width {w} (minimum {MIN_SHORT_SIDE_NET_PX:g})")
+
+
 def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, det_section,
-                   edge_kwargs: dict | None = None) -> tuple[Callable, dict]:
+                   edge_kwargs: dict | None = None,
+                   unet_short_px: float | None = None) -> tuple[Callable, dict]:
     """(detect(frame, image) -> Detections, weights sha256 by model) for the chosen method.
 
     `cam` is the camera of the images the detector gets (the cropped one with --crop).
     `edge_kwargs`: extra EdgeDetector arguments (module_size_m, preset) for the edge method.
+    `unet_short_px`: expected module short side [px] in those images, for the "auto" U-Net width.
+    For the U-Net the returned dict also holds "unet_input": "WxH (how it was chosen)".
     """
     from inspector.vision.detector import make_detector
 
@@ -323,7 +385,14 @@ def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, d
             raise InspectorError(f"replay --detector {name}: {info}")
         shas[name] = info
         manifest = None if wdir is None else Path(wdir) / "manifest.toml"
-        det = make_detector(name, manifest=manifest, threads=options.threads)
+        kw: dict[str, Any] = {}
+        if name == "unet":
+            from inspector.vision.unet import unet_sizes
+
+            width, how = unet_width_for(options, det_section, cam, unet_short_px)
+            kw = unet_sizes(width)
+            shas["unet_input"] = f"{kw['input_size'][0]}x{kw['input_size'][1]} ({how})"
+        det = make_detector(name, manifest=manifest, threads=options.threads, **kw)
         return (lambda frame, image: det.detect(image)), shas
     # edge
     mask_fn = None
@@ -428,13 +497,16 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
     m0 = plant.modules[int(plant.row_modules(row)[0])]  # the edge method's aspect/corner model
     edge_kwargs = {"module_size_m": (float(m0.width_m), float(m0.height_m)),
                    "preset": "thermal" if flight.meta.get("camera") == "thermal" else "rgb"}
-    detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"], edge_kwargs)
+    unet_short_px = row_view_short_px(flight, plant, row, pipe_cam, in_span) if options.detector == "unet" else None
+    detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"], edge_kwargs, unet_short_px)
+    unet_input = shas.pop("unet_input", None)
     pipe = ReplayPipeline(plant, cam, row, direction, detect, options, secs)
 
     out = Path(out_dir)
     meta = {"flight": str(flight_dir), "flight_name": flight.name, "detector": options.detector,
             "fps": options.fps, "flight_fps": flight.fps, "crop": options.crop,
             "roi_px": list(pipe.roi) if pipe.roi else None, "filter": options.filter, "inspected_row": int(row),
+            "unet_input": unet_input,
             "direction": int(direction), "frames_selected": int(sel.size),
             "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(options).items()}}
     t_start = time.perf_counter()
@@ -444,7 +516,8 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
         w.write_meta(cfg_toml, shas, meta)
         w.event(float(t_span[0]), f"replay {flight_dir} detector={options.detector} filter={options.filter} "
                                   f"fps={options.fps} crop={options.crop} row={row} direction={direction:+d} "
-                                  f"frames={sel.size}/{len(flight.frames)}")
+                                  f"frames={sel.size}/{len(flight.frames)}"
+                                  + (f" unet_input={unet_input}" if unet_input else ""))
         last_status = None
         end_in_view = False
         with _Progress(progress, f"replay {flight.name} [{options.detector}]", int(sel.size)) as bar:
@@ -494,5 +567,6 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
 
 
 __all__ = ["ReplayOptions", "ReplayPipeline", "ReplaySummary", "FrameResult", "replay_flight", "select_frames",
-           "crop_roi", "cropped_camera", "flight_direction", "build_detector", "weights_available", "DETECTORS",
+           "crop_roi", "cropped_camera", "flight_direction", "build_detector",
+           "unet_width_for", "typical_view_position", "row_view_short_px", "weights_available", "DETECTORS",
            "FILTERS"]

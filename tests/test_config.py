@@ -37,7 +37,7 @@ def test_minimal_mission_gets_the_paper_defaults(tmp_path):
     assert cfg.mission.plant == (tmp_path / "plant.geojson").resolve()
     assert cfg.name == "m" and cfg.mission.coverage_threshold == 0.99 and cfg.mission.camera == "rgb"
     d = cfg.detector
-    assert (d.unet_input, d.unet_threshold, d.yolo_input, d.yolo_score) == ((480, 270), 0.8, 640, 0.8)
+    assert (d.unet_input_width, d.unet_threshold, d.yolo_input, d.yolo_score) == (480, 0.8, 640, 0.8)
     assert (d.edge_max_dim_px, d.preseg_input) == (800, (400, 225))
     s = cfg.structure
     assert (s.max_overlap, s.size_percentile, s.ransac_residual_frac, s.gap_th) == (0.2, 75.0, 0.2, 0.1)
@@ -67,8 +67,8 @@ def test_unknown_keys_are_rejected_with_their_dotted_path(tmp_path, body, expect
     ("[sim]\nseed = 1.5\n", "sim.seed = 1.5: must be an integer"),
     ("[detector]\npreseg = 1\n", "detector.preseg = 1: must be a boolean (true or false)"),
     ("[detector]\nmethod = \"rcnn\"\n", 'detector.method = "rcnn": must be one of "unet", "yolo", "edge"'),
-    ("[detector]\nunet_input = [480]\n", "detector.unet_input = [480]: must be a list of 2 values (got 1)"),
-    ("[detector]\nunet_input = 480\n", "detector.unet_input = 480: must be a list of 2 values"),
+    ("[detector]\nunet_input_width = [480]\n", 'detector.unet_input_width = [480]: must be an integer or one of "auto"'),
+    ("[detector]\nunet_input_width = 480.0\n", 'detector.unet_input_width = 480.0: must be an integer or one of "auto"'),
     ("rows = [1, \"2\"]\n", 'mission.rows[1] = "2": must be an integer'),
     ("time = \"tomorrow\"\n", 'mission.time = "tomorrow": is not an ISO 8601 date-time'),
     ("time = 2026-06-21T10:00:00\n", "mission.time = 2026-06-21T10:00:00: needs a UTC offset"),
@@ -84,7 +84,8 @@ def test_wrong_types_are_rejected(tmp_path, body, expect):
     ("[detector]\nunet_threshold = 1.5\n", "detector.unet_threshold = 1.5: must be <= 1"),
     ("coverage_threshold = -0.1\n", "mission.coverage_threshold = -0.1: must be >= 0"),
     ("rows = [0, -1]\n", "mission.rows[1] = -1: must be >= 0"),
-    ("[detector]\nunet_input = [480, 8]\n", "detector.unet_input[1] = 8: must be >= 16"),
+    ("[detector]\nunet_input_width = 488\n", 'detector.unet_input_width = 488: must be a multiple of 16 in [160, 1920] or "auto"'),
+    ("[detector]\nunet_input_width = 1936\n", 'detector.unet_input_width = 1936: must be a multiple of 16 in [160, 1920] or "auto"'),
     ("[planner]\nmax_view_angle_deg = 90\n", "planner.max_view_angle_deg = 90: must be < 90"),
     ("[camera]\nfps = nan\n", "camera.fps = nan: must be finite"),
     # cross-field rules

@@ -1,5 +1,5 @@
 """`inspector replay FLIGHT --detector unet|yolo|edge|truth [--fps F] [--crop 0.2] [--out RUN]
-[--filter paper|ekf]`: run the localization pipeline offline on a flight folder.
+[--filter paper|ekf] [--unet-width W|auto]`: run the localization pipeline offline on a flight folder.
 
 Writes a run folder (DESIGN.md): detections.jsonl (module ids, track ids, gaps, bench_end and
 the localizer's per-frame diagnostics), poses.csv (kalman and pnp rows), telemetry.csv,
@@ -11,6 +11,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+
+def _unet_width(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer or auto") from None
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -28,6 +37,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="stop after N processed frames")
     parser.add_argument("--weights", type=Path, default=None, help="weights folder with manifest.toml")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    parser.add_argument("--unet-width", type=_unet_width, default=None, metavar="W|auto",
+                        help="U-Net input width [px] (multiple of 16; 480 = training size) or auto "
+                             "(from the module size seen from the flight's typical GNSS position); "
+                             "default: the config's detector.unet_input_width")
     parser.add_argument("--truth-noise-px", type=float, default=0.0, help="truth detector: corner noise sigma [px]")
     parser.add_argument("--truth-drop", type=float, default=0.0, help="truth detector: drop probability [-]")
     parser.add_argument("--truth-fp", type=float, default=0.0, help="truth detector: false positives per frame [-]")
@@ -44,7 +57,8 @@ def run(args) -> int:
     opts = ReplayOptions(detector=args.detector, fps=args.fps, crop=args.crop, filter=args.filter, row=args.row,
                          max_frames=args.max_frames, truth_noise_px=args.truth_noise_px,
                          truth_drop_rate=args.truth_drop, truth_fp_per_frame=args.truth_fp, truth_seed=args.seed,
-                         config=args.config, weights_dir=args.weights, threads=args.threads)
+                         config=args.config, weights_dir=args.weights, threads=args.threads,
+                         unet_width=args.unet_width)
     out = args.out
     if out is None:
         name = read_flight(args.flight, truth=False).name

@@ -225,6 +225,26 @@ def evaluate_folder(folder: str | Path, detector, every: int = 1, max_frames: in
             "cpu_ms_median": float(np.median(cpu_ms)) if cpu_ms else nan}
 
 
+def unet_width_of_folder(folder: str | Path, width: str) -> int:
+    """`width` as an int, or for "auto" the width `inspector replay --unet-width auto` picks for
+    the flight folder (its plant, inspected row, camera and whole GNSS track)."""
+    if width != "auto":
+        return int(width)
+    from inspector.plant import load_plant
+    from inspector.record import read_flight
+    from inspector.replay import row_view_short_px
+    from inspector.vision.unet import auto_unet_width
+
+    flight = read_flight(Path(folder), truth=False)
+    plant = load_plant(flight.plant_path)
+    t, ft = flight.telemetry.t_s, flight.frames.t_s
+    in_span = (t >= ft.min() - 1.0) & (t <= ft.max() + 1.0)  # as the replay of every frame
+    short = row_view_short_px(flight, plant, flight.inspected_row, flight.camera, in_span)
+    if short is None:
+        raise FlightFolderError(f"{folder}: --unet-width auto needs GNSS positions in telemetry.csv")
+    return auto_unet_width(short, (flight.camera.width, flight.camera.height))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", nargs="+", type=Path)
@@ -233,14 +253,28 @@ def main() -> None:
     ap.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--weights", type=Path, default=None, help="manifest.toml to load the model from")
+    ap.add_argument("--unet-width", default="480", metavar="W|auto",
+                    help="U-Net input width [px] (multiple of 16) or auto (per folder, from its GNSS track "
+                         "and plant, as `inspector replay --unet-width auto`)")
     a = ap.parse_args()
     from inspector.vision.detector import make_detector
 
     kw = {"threads": a.threads}
     if a.weights is not None:
         kw["manifest"] = a.weights
-    det = make_detector(a.detector, **kw)
-    res = [evaluate_folder(f, det, a.every, a.max_frames) for f in a.folders]
+    res = []
+    for f in a.folders:
+        extra = {}
+        if a.detector == "unet":
+            from inspector.vision.unet import unet_sizes
+
+            width = unet_width_of_folder(f, a.unet_width)
+            extra = unet_sizes(width)
+        det = make_detector(a.detector, **kw, **extra)
+        r = evaluate_folder(f, det, a.every, a.max_frames)
+        if extra:
+            r["unet_input"] = list(extra["input_size"])
+        res.append(r)
     print(json.dumps(res, indent=1))
 
 

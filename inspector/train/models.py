@@ -97,8 +97,16 @@ class WithSigmoid(nn.Module):
 
 
 def export_onnx(net: nn.Module, path: str, input_wh: tuple[int, int]) -> None:
-    """Export `net` (+ sigmoid) to ONNX with input "image" (1,3,H,W) and output "mask"."""
+    """Export `net` (+ sigmoid) to ONNX with input "image" (1,3,H,W) and output "mask".
+
+    The export traces at `input_wh`; :func:`inspector.train.dynamic.make_file_size_dynamic` then
+    makes H and W symbolic (any multiple of 16; `input_wh` stays the default size in the
+    model's metadata), with outputs bit-identical at `input_wh`.
+    """
+    from inspector.train.dynamic import make_file_size_dynamic
+
     net = WithSigmoid(net).eval()
     dummy = torch.zeros(1, 3, input_wh[1], input_wh[0])
     torch.onnx.export(net, (dummy,), path, input_names=["image"], output_names=["mask"],
                       opset_version=17, dynamo=False)
+    make_file_size_dynamic(path, path)

@@ -15,23 +15,113 @@ Model contract (what `inspector train` exports; any ONNX model with this I/O wor
 input ``(1, 3, H_in, W_in)`` float32 RGB in [0, 1]; one output ``(1, 1, H_m, W_m)`` float32
 probabilities in [0, 1] with ``W_in / W_m == H_in / H_m`` an integer.
 
+Input size. The net is fully convolutional and the shipped file has symbolic H/W
+(:mod:`inspector.train.dynamic`), so it runs at any input whose sides are multiples of 16; the
+manifest's 480x272 is the default. A far module is a few net pixels wide at 480 (PPA2 at 23 m:
+~10x22), so :func:`auto_unet_width` picks the smallest width of :data:`UNET_WIDTHS` at which
+the expected module short side (:func:`view_short_side_px`: the row's modules projected from
+the camera position) reaches :data:`MIN_SHORT_SIDE_NET_PX`, and :func:`unet_sizes`
+gives the (input, content) sizes of a width. The post-processing (opening, growth, minimum
+area) stays in mask pixels: the net sees a nearer-looking module at a larger width.
+
 :class:`PreSegmenter` runs the same kind of network trained on row-area masks (400x225,
 no erosion) and returns a binary mask at the image resolution for the edge method.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from inspector.errors import WeightsError
+from inspector.errors import ConfigError, WeightsError
 from inspector.types import Detections, ModuleDetection
 from inspector.vision.detector import StageClock, check_image
 from inspector.vision.postprocess import map_box, mask_to_image_affine, rect_corners, rects_from_mask
 from inspector.weights import WeightsEntry, open_model
+
+
+# widths the detector may run at: multiples of 16, 16:9 content (the camera frame)
+UNET_WIDTHS = (480, 640, 800, 960)
+UNET_WIDTH_RANGE = (160, 1920)  # what the config accepts [px]
+# smallest expected module short side [net px] the U-Net is trusted with (see MODEL_CARD.md
+# "Input size"): chosen from the size-binned detection success on the TRAINING folder's
+# validation split (python -m inspector.train.size_bins), never from the replicas
+MIN_SHORT_SIDE_NET_PX = 12.0
+
+
+def unet_sizes(width_px: int, aspect: tuple[int, int] = (16, 9)) -> dict[str, tuple[int, int]]:
+    """UNetDetector keyword arguments of a net width: the content keeps `aspect`, the input pads
+    its height up to a multiple of 16 (480 -> content 480x270 in a 480x272 input).
+
+    Raises
+    ------
+    ConfigError
+        for a width that is not a multiple of 16 or outside :data:`UNET_WIDTH_RANGE`.
+    """
+    lo, hi = UNET_WIDTH_RANGE
+    if isinstance(width_px, bool) or not isinstance(width_px, int) or width_px % 16 or not lo <= width_px <= hi:
+        raise ConfigError(f"U-Net input width {width_px!r} must be a multiple of 16 in [{lo}, {hi}]")
+    ch = round(width_px * aspect[1] / aspect[0])
+    return {"input_size": (width_px, -(-ch // 16) * 16), "content_size": (width_px, ch)}
+
+
+def net_scale(width_px: int, image_wh: tuple[int, int]) -> float:
+    """Resize factor image -> net content at `width_px` (the smaller axis factor when the image
+    is not 16:9, e.g. the narrow crop) [net px / image px]."""
+    cw, ch = unet_sizes(width_px)["content_size"]
+    return min(cw / image_wh[0], ch / image_wh[1])
+
+
+def view_short_side_px(cam, camera_m: np.ndarray, corners_m: np.ndarray, quantile: float = 0.1) -> float:
+    """Short side [image px] that a `quantile` of the modules `corners_m` (N, 4, 3) fully in the
+    image are smaller than (default 0.1: the far end of the view), for a camera at `camera_m`
+    looking at the nearest of them (distortion and roll ignored).
+
+    The projected quad includes the foreshortening of tilted modules seen from above, like the
+    training masks the minimum is measured on; a frontal view gives ``fx * short_side_m / d``.
+    """
+    from inspector.camera import look_at, project_points
+
+    c = np.asarray(corners_m, float).reshape(-1, 4, 3)
+    p = np.asarray(camera_m, float).reshape(3)
+    centres = c.mean(axis=1)
+    pose = look_at(p, centres[int(np.argmin(np.linalg.norm(centres - p, axis=1)))])
+    px, depth = project_points(cam, pose, c.reshape(-1, 3))
+    px, depth = px.reshape(-1, 4, 2), np.asarray(depth).reshape(-1, 4)
+    inside = ((depth > 0).all(axis=1) & (px[..., 0] >= 0).all(axis=1) & (px[..., 0] < cam.width).all(axis=1)
+              & (px[..., 1] >= 0).all(axis=1) & (px[..., 1] < cam.height).all(axis=1))
+    q = px[inside] if inside.any() else px[[int(np.argmin(np.linalg.norm(centres - p, axis=1)))]]
+    side_a = 0.5 * (np.linalg.norm(q[:, 1] - q[:, 0], axis=1) + np.linalg.norm(q[:, 2] - q[:, 3], axis=1))
+    side_b = 0.5 * (np.linalg.norm(q[:, 2] - q[:, 1], axis=1) + np.linalg.norm(q[:, 3] - q[:, 0], axis=1))
+    return float(np.quantile(np.minimum(side_a, side_b), quantile))
+
+
+def auto_unet_width(short_side_px: float, image_wh: tuple[int, int],
+                    min_short_px: float = MIN_SHORT_SIDE_NET_PX,
+                    widths: tuple[int, ...] = UNET_WIDTHS) -> int:
+    """The smallest width of `widths` at which a module whose short side is `short_side_px`
+    image pixels (:func:`view_short_side_px`) is at least `min_short_px` net pixels (the
+    largest width when none is enough).
+
+    Parameters
+    ----------
+    short_side_px : expected module short side in the images the detector gets [px]
+    image_wh : their (width, height) [px]
+    """
+    if not (short_side_px > 0 and math.isfinite(short_side_px)):
+        raise ConfigError(f"auto U-Net width: module short side {short_side_px!r} px must be a positive number")
+    for w in sorted(widths):
+        if short_side_px * net_scale(w, image_wh) >= min_short_px:
+            return w
+    return max(widths)
+
+
+EXPORT_WIDTH_KEY = "inspector.export_input_width"  # = inspector.train.dynamic's (no onnx import here)
+EXPORT_HEIGHT_KEY = "inspector.export_input_height"
 
 
 class _SegNet:
@@ -47,11 +137,19 @@ class _SegNet:
             content_size = content_size or (self.entry.content_width, self.entry.content_height)
         self.input_name = inp.name
         shape = inp.shape
+        h, w = shape[2], shape[3]
+        static = isinstance(h, int) and isinstance(w, int)
         if input_size is None:
-            h, w = shape[2], shape[3]
-            if not (isinstance(h, int) and isinstance(w, int)):
-                raise WeightsError(f"{self.path}: dynamic input size {shape}: give input_size=(w, h)")
+            if not static:  # a net converted by inspector.train.dynamic keeps its export size
+                meta = self.session.get_modelmeta().custom_metadata_map
+                try:
+                    w, h = int(meta[EXPORT_WIDTH_KEY]), int(meta[EXPORT_HEIGHT_KEY])
+                except (KeyError, ValueError):
+                    raise WeightsError(f"{self.path}: dynamic input size {shape}: give input_size=(w, h)") from None
             input_size = (w, h)
+        elif static and (int(input_size[0]), int(input_size[1])) != (w, h):
+            raise WeightsError(f"{self.path}: the net's input is fixed at {w}x{h}, cannot run at "
+                               f"{input_size[0]}x{input_size[1]} (convert it: python -m inspector.train.dynamic)")
         self.input_wh = (int(input_size[0]), int(input_size[1]))
         if content_size is None:  # the 16:9 camera frame inside the (padded) input
             content_size = (self.input_wh[0], min(self.input_wh[1], round(self.input_wh[0] * 9 / 16)))
