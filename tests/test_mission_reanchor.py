@@ -158,25 +158,32 @@ class _GivenDetections:
 
 
 def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_at: int = 3,
-                           inits_after_gap: list | None = None):
+                           inits_after_gap: list | None = None, n: int = 24, vel_bias_m_s: float = 0.0,
+                           reacquire_s: float = 2.0, score_from: int = 14, out: dict | None = None):
     """FramePipeline along row 1 from before its start at 0.28 m per frame and 3 fps, frames in `skip`
-    not delivered (a stall); returns (correct, wrong) ids over the frames after the gap."""
+    not delivered (a stall); returns (correct, wrong) ids over the frames after the gap (from frame
+    `score_from` on). `vel_bias_m_s` is added to the telemetry velocity along the row during the
+    stall (the dead-reckoned pose is then that much x the stall off); `out` gets the pipeline's
+    counters."""
     from inspector.estimation.localizer import LocalizerParams, TelemetrySample
     from inspector.mission.inspection import FramePipeline, TelemetryHistory
     from inspector.mission.planner import RowPlan
 
-    dt_s, step_m, n = 1.0 / 3.0, 0.28, 24
+    dt_s, step_m = 1.0 / 3.0, 0.28
     poses = scenes.flight_poses(plant, 1, -6.0, step_m, n, standoff_m=16)
     axis = plant.row_axis(1)
     hist = TelemetryHistory()
     v_enu = axis * step_m / dt_s
+    stall_s = (100.0 + (skip.start - 1) * dt_s, 100.0 + skip.stop * dt_s) if len(skip) else (0.0, 0.0)
     for i in range(int(n * dt_s * 50) + 10):  # true velocity at 50 Hz (NED) for the dead reckoning
-        hist.add(TelemetrySample(100.0 + 0.02 * i, vn_m_s=float(v_enu[1]), ve_m_s=float(v_enu[0]),
-                                 vd_m_s=float(-v_enu[2])))
+        t = 100.0 + 0.02 * i
+        v = v_enu + (axis * vel_bias_m_s if stall_s[0] < t < stall_s[1] else 0.0)
+        hist.add(TelemetrySample(t, vn_m_s=float(v[1]), ve_m_s=float(v[0]), vd_m_s=float(-v[2])))
     det = _GivenDetections()
     pipe = FramePipeline(plant, cam, det, LocalizerParams())
     pipe.tel_history = hist
     pipe.reanchor_gap_factor = gap_factor
+    pipe.reacquire_s = reacquire_s
     rp = RowPlan.__new__(RowPlan)
     object.__setattr__(rp, "row", 1)
     object.__setattr__(rp, "direction", 1)
@@ -197,11 +204,13 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
         if k == confirm_at:
             pipe.confirm_anchor()  # what the controller does once the bench end was seen in 3 frames
         a = pipe.last_association
-        if k > max(skip.stop, 14) and a is not None:
+        if k > max(skip.stop, score_from) and a is not None:
             o, b = _score(plant, tf, a)
             ok, bad = ok + o, bad + b
         if k == skip.stop and inits_after_gap is not None:
             inits_after_gap.append(pipe.associator.p.init)
+    if out is not None:
+        out.update(n_reanchors=pipe.n_reanchors, n_reacquires=pipe.n_reacquires)
     return ok, bad, pipe.n_reanchors
 
 
@@ -235,6 +244,25 @@ def test_pipeline_gap_before_the_anchor_is_confirmed_restarts_from_the_bench_end
     inits = []
     _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8, confirm_at=3, inits_after_gap=inits)
     assert inits == ["none"]  # after it: seed-only
+
+
+def test_pipeline_reacquires_at_the_bench_end_when_the_dead_reckoning_is_ambiguous(world):
+    """After a stall the dead-reckoned pose is half a column off (a velocity error during the stall),
+    so no seed is ambiguous-free and none is taken. Seed-only, the row would have no ids from then on
+    (a PPA2 flight under CPU load went 5 minutes without); after `reacquire_s` without ids the fresh
+    associator may initialise at the bench end still in view, and the ids come back right."""
+    plant, cam = world
+    col_m = float(np.median([plant.modules[i].width_m for i in plant.row_modules(1)]))
+    skip = range(12, 15)
+    bias = 0.5 * col_m / ((len(skip) + 1) / 3.0)  # the dead-reckoned pose ends up 0.5 column off
+    c: dict = {}
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, skip, 1.8, n=34, vel_bias_m_s=bias,
+                                           reacquire_s=float("inf"), score_from=15, out=c)
+    assert n_re == 0 and c["n_reacquires"] == 0 and ok == 0 and bad == 0, (ok, bad, c)  # seed refused
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, skip, 1.8, n=34, vel_bias_m_s=bias, reacquire_s=2.0,
+                                           score_from=15, out=c)
+    assert c["n_reacquires"] == 1 and n_re == 0, c
+    assert ok >= 60 and bad == 0, (ok, bad)
 
 
 def test_offset_gate_allows_for_a_gnss_jump_but_is_not_broken_by_a_spurious_one():

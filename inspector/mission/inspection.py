@@ -248,8 +248,16 @@ class FramePipeline:
         self._frame_dt_s: float | None = None  # typical frame interval (running median of recent ones) [s]
         self._recent_dt_s: list[float] = []
         self.reanchor_move_cols = 0.35  # ... when the camera moved more than this many columns [-]
+        # after the tracks were dropped (anchor confirmed), the ids come from the dead-reckoned pose only
+        # while that is within a fraction of a column; when no seed is taken for this long, the fresh
+        # associator may also initialise at the next bench gap or end in view, as at a row start (the
+        # pose only picks which gap). Measured: a PPA2 flight under CPU load lost vision at 4 fps, the
+        # predicted pose stayed 0.2-0.5 columns off and no seed was taken for 5 minutes
+        self.reacquire_s = 2.0  # [s]
+        self._unseeded_since_s: float | None = None
         self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
         self.n_reanchors = 0
+        self.n_reacquires = 0  # fresh associators allowed to initialise at gaps/ends after the anchor
         self._assoc_params: AssociationParams | None = None
         self._anchored = False  # the association had ids in this row (an anchor was seen)
         self.anchor_confirmed = False  # the controller confirmed the row's anchor (`confirm_anchor`)
@@ -269,6 +277,7 @@ class FramePipeline:
         self._last_t_s = None
         self._ref = None
         self._n_rejected = 0
+        self._unseeded_since_s = None
         self._recent_dt_s = []
         self._frame_dt_s = None
         self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
@@ -299,6 +308,24 @@ class FramePipeline:
         init = "none" if self.anchor_confirmed else self._assoc_params.init
         self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init=init))
         self._n_rejected = 0
+
+    def _reacquire_at_anchors(self, t_s: float, note: str) -> str:
+        """After the anchor: when the association has had no ids for `reacquire_s`, let a fresh
+        associator initialise at a bench gap or end as well (the seeds from the predicted pose stay
+        possible); returns the frame's note."""
+        if not self.anchor_confirmed or self.associator.initialised:
+            self._unseeded_since_s = None
+            return note
+        if self._unseeded_since_s is None:
+            self._unseeded_since_s = t_s
+            return note
+        if self.associator.p.init == "none" and t_s - self._unseeded_since_s > self.reacquire_s:
+            self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="any"))
+            self.n_reacquires += 1
+            note = ((note + "; ") if note else "") + (
+                f"no ids for {t_s - self._unseeded_since_s:.1f} s: the association may re-initialise at the next "
+                f"bench gap or end in view")
+        return note
 
     def _new_associator(self, params: AssociationParams) -> Associator:
         return Associator(self.plant, self.cam, self.row, params, anchor_params=self.anchor_params)
@@ -410,6 +437,7 @@ class FramePipeline:
             if n:
                 self.n_reanchors += 1
                 note = (note + "; " if note else "") + f"association re-anchored from the {how} pose ({n} modules)"
+        note = self._reacquire_at_anchors(frame.t_s, note)
         cam_vehicle = None
         if tel is not None:
             pos, _, _ = self.localizer.telemetry_to_model(tel)

@@ -47,7 +47,7 @@ from inspector.mission.guidance import RowTrack
 from inspector.mission.inspection import AnchorConfirmation, FrameResult, RowGeometryMetrics
 from inspector.mission.reinspection import (CloseupHold, CloseupPlan, Hold, ReinspectionPlan, SegmentPlan,
                                             segment_association_params, segment_legs, write_reinspection)
-from inspector.mission.row_check import AnchorRowCheck, position_with_attitude, set_attitude
+from inspector.mission.row_check import position_with_attitude, set_attitude
 from inspector.types import Detections, Pose
 from inspector.vision.patches import module_patch
 
@@ -256,14 +256,8 @@ class ReinspectionFlight:
     run_dir : run folder (plan.geojson is rewritten with the re-inspection features; closeups.csv)
     """
 
-    def __init__(self, rplan: ReinspectionPlan, plant, run_dir: Path,
-                 row_check_tilts_deg: tuple[float, ...] = (-13.0, 13.0), row_check_frames: int = 3) -> None:
-        if any(abs(t) > 45.0 for t in row_check_tilts_deg) or row_check_frames < 0:
-            raise InspectorError(f"ReinspectionFlight: row_check_tilts_deg {row_check_tilts_deg} must be within "
-                                 f"+-45 deg, row_check_frames {row_check_frames} >= 0 (0: no row check)")
+    def __init__(self, rplan: ReinspectionPlan, plant, run_dir: Path) -> None:
         self.rplan, self.plant = rplan, plant
-        self.row_check_tilts_deg = tuple(float(t) for t in row_check_tilts_deg)
-        self.row_check_frames = int(row_check_frames) if self.row_check_tilts_deg else 0
         self.row_checks: list[dict] = []  # per segment: frames, scores per shift, shift applied
         self.run_dir = Path(run_dir)
         self.records: dict[str, CloseupRecord] = {}
@@ -322,7 +316,7 @@ class ReinspectionFlight:
                   f"{np.round(ctl.offset_now(), 2).tolist()} m")
         if not await ctl._settle_at(anchor):
             return False
-        if self.row_check_frames and not await self._row_check(ctl, rp, seg):
+        if ctl._row_check is not None and not await self._row_check(ctl, rp, seg):
             return False
         self._anchor_offset = ctl.offset_now().copy()
         # 3. the legs
@@ -366,13 +360,13 @@ class ReinspectionFlight:
         return True
 
     async def _row_check(self, ctl, rp, seg: SegmentPlan) -> bool:
-        """Which row the segment's anchor association labelled (`inspector.mission.row_check.AnchorRowCheck`,
-        from the anchor view point at rest); with a correction the drone settles again on the anchor
-        view point with the new offset. False only when the mission was aborted meanwhile."""
+        """Which row the segment's anchor association labelled: the controller's `AnchorRowCheck`
+        (`ControllerParams.row_check_*`, the same step as at a row's anchor in the main mission), at rest
+        on the anchor view point. With a correction the drone settles again on the anchor view point
+        with the new offset. False only when the mission was aborted meanwhile."""
         rec = {"segment": seg.index}
         self.row_checks.append(rec)
-        step = AnchorRowCheck(self.plant, self.row_check_tilts_deg, self.row_check_frames)
-        if not await step.run(ctl, rp, f"segment {seg.index + 1} row check", rec):
+        if not await ctl._row_check.run(ctl, rp, f"segment {seg.index + 1} row check", rec):
             return False
         if rec["shift"]:  # the anchor view point, with the corrected offset
             return await ctl._settle_at(np.asarray(rp.anchor_view_m, float))
