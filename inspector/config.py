@@ -407,8 +407,9 @@ class DetectorSection:
         480, "U-Net input width [px]: a multiple of 16 in [160, 1920] (16:9 content, height padded to "
              "a multiple of 16; 480 = the training size), or \"auto\" = the smallest of 480, 640, 800, 960 "
              "at which 90 % of the inspected row's modules in view are expected >= 12 net px on their "
-             "short side (weights/MODEL_CARD.md \"Input size\"). Used by replay and "
-             "`python -m inspector.train.evaluate`; the flight (sim/fly) still runs the manifest's 480")
+             "short side (weights/MODEL_CARD.md \"Input size\"), seen from the middle of each planned "
+             "pass (sim/fly: the widest row's choice) or from the GNSS track (replay; also "
+             "`python -m inspector.train.evaluate`)")
     unet_threshold: float = opt(0.8, "U-Net mask threshold [-]", min=0.0, max=1.0)
     yolo_input: int = opt(640, "YOLOv8n-seg letterbox size [px] (a multiple of 32)", min=32)
     yolo_score: float = opt(0.8, "YOLO score threshold [-]", min=0.0, max=1.0)

@@ -227,3 +227,29 @@ def test_min_reliable_size_is_the_lower_edge_from_which_every_bin_reaches_the_ta
     assert [round(r["success"], 2) for r in rows] == [0.30, 0.90, 0.97, 0.99]
     assert min_reliable_size(rows, 0.95) == 12.0
     assert min_reliable_size(rows, 0.995) == float("inf")
+
+
+def test_mission_detector_takes_the_configured_or_auto_width():
+    """The flight's U-Net gets detector.unet_input_width; "auto" looks at the plan's passes (a 12 m
+    PPA1 pass keeps the 480 default; the same row planned from 30 m needs a wider input)."""
+    import dataclasses
+
+    from inspector.config import load_mission
+    from inspector.mission.inspection import build_detector, mission_unet_width
+    from inspector.mission.planner import planner_from_mission
+    from inspector.plant import load_plant
+
+    cfg = load_mission("missions/ppa1.toml")
+    plant = load_plant(cfg.mission.plant)
+    cam = cfg.camera.camera_model()
+    plan = planner_from_mission(cfg, plant).plan(cfg.mission.time)
+    auto = dataclasses.replace(cfg.detector, unet_input_width="auto")
+    assert mission_unet_width(auto, cam, plant, plan) == 480
+    assert mission_unet_width(auto, cam, plant, None) == 480
+    far = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, standoff_m=30.0))
+    far_plan = planner_from_mission(far, plant).plan(cfg.mission.time)
+    assert far_plan.rows, far_plan.refusal_message()
+    assert mission_unet_width(auto, cam, plant, far_plan) > 480
+    fixed = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, unet_input_width=640))
+    det = build_detector(fixed, "unet", cam, plant, plan)
+    assert det.net.input_wh == (640, 368) and det.net.content_wh == (640, 360)

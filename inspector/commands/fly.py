@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     plan = planner_from_mission(cfg, plant).plan(cfg.mission.time)
     if not plan.ok:
         raise PlanningError(plan.refusal_message())
-    detector, method, note = mission_detector(cfg, args.detector, cam, plant)
+    detector, method, note = mission_detector(cfg, args.detector, cam, plant, plan)
     if note:
         log.warning(note)
     run_dir = new_run_dir(cfg.output.runs_dir, cfg.name, args.out)

@@ -74,7 +74,7 @@ def preflight(args: argparse.Namespace):
     if getattr(args, "modules", None) is not None:
         rplan = reinspection_plan(args, cfg, model)
         plan = rplan.plan
-    detector, method, note = mission_detector(cfg, args.detector, cam, model)
+    detector, method, note = mission_detector(cfg, args.detector, cam, model, plan)
     if note:
         log.warning(note)
     home_model = np.asarray(plan.home_m, float)

@@ -17,6 +17,7 @@ Everything here is synchronous; the controller runs `FramePipeline.process` in
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import threading
 import time
@@ -60,7 +61,26 @@ from inspector.vision.patches import PatchParams, PatchStore, module_patch
 # --------------------------------------------------------------------------- detector
 
 
-def build_detector(cfg, method: str, cam: CameraModel, plant: Plant):
+def mission_unet_width(d, cam: CameraModel, plant: Plant, plan=None) -> int:
+    """The U-Net input width of a mission: `detector.unet_input_width`, or for "auto" the widest of
+    the rows' choices (`inspector.vision.unet.auto_unet_width`: the module short side seen from the
+    middle of each planned pass; without a plan the default 480)."""
+    from inspector.vision.unet import auto_unet_width, view_short_side_px
+
+    w = d.unet_input_width
+    if w != "auto":
+        return int(w)
+    if plan is None or not plan.rows:
+        return 480
+    widths = []
+    for rp in plan.rows:
+        mid_m = 0.5 * (np.asarray(rp.start_m, float) + np.asarray(rp.end_m, float))
+        corners = plant.corners_m[plant.row_modules(rp.row)]
+        widths.append(auto_unet_width(view_short_side_px(cam, mid_m, corners), (cam.width, cam.height)))
+    return max(widths)
+
+
+def build_detector(cfg, method: str, cam: CameraModel, plant: Plant, plan=None):
     """The detector the mission flies with, or a WeightsError telling what to do instead.
 
     Parameters
@@ -69,6 +89,7 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant):
     method : "unet", "yolo" or "edge" (overrides cfg.detector.method)
     cam : the camera model of the frames
     plant : the model plant (module size for the edge method)
+    plan : the mission plan (the module size seen from its passes, for `unet_input_width = "auto"`)
     """
     from inspector.vision.detector import make_detector
 
@@ -85,7 +106,11 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant):
         manifest = default_weights_dir() / "manifest.toml"
     try:
         if method == "unet":
-            return make_detector("unet", manifest=manifest, threshold=d.unet_threshold)
+            from inspector.vision.unet import unet_sizes
+
+            width = mission_unet_width(d, cam, plant, plan)
+            logging.getLogger("inspector.mission").info("U-Net input width %d px (detector.unet_input_width = %r)", width, d.unet_input_width)
+            return make_detector("unet", manifest=manifest, threshold=d.unet_threshold, **unet_sizes(width))
         if method == "yolo":
             return make_detector("yolo", manifest=manifest)
     except ConfigError:
@@ -96,7 +121,8 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant):
     raise ConfigError(f"detector {method!r} is not one of unet, yolo, edge")
 
 
-def mission_detector(cfg, requested: str | None, cam: CameraModel, plant: Plant) -> tuple[object, str, str]:
+def mission_detector(cfg, requested: str | None, cam: CameraModel, plant: Plant,
+                     plan=None) -> tuple[object, str, str]:
     """The mission's detector: `requested` (--detector) or the configured `detector.method`.
 
     A configured (not requested) learned detector whose weights are missing or unusable falls
@@ -109,7 +135,7 @@ def mission_detector(cfg, requested: str | None, cam: CameraModel, plant: Plant)
     """
     method = requested or cfg.detector.method
     try:
-        return build_detector(cfg, method, cam, plant), method, ""
+        return build_detector(cfg, method, cam, plant, plan), method, ""
     except WeightsError as e:
         if requested or method == "edge":
             raise
