@@ -7,18 +7,20 @@ How it works (per frame):
 2. Ground: a tileable texture on the plane ``z = ground_z_m`` warped by one homography at half
    resolution (wrap-around tiling), darkened inside the shadows the benches cast along the sun
    direction, then upscaled; sky above the horizon. Only the parts some canvas pixel outside
-   every bench quad needs are looked up and upscaled (`_ground_blocks`; pixel-identical).
+   every bench quad needs are looked up and upscaled (`_ground_blocks`; pixel-identical). The
+   ground tiles and the half-resolution buffer are BGRA (OpenCV's 4-channel remap and resize are
+   faster than the 3-channel ones; the same values per channel), the canvas is BGR.
 3. Benches, far to near (painter's order handles occlusion): each bench is its own tilted plane.
    It is split into chunks of a few module columns; each chunk's pre-rendered texture (cells,
    busbars, bright aluminium frames, dark inter-module gaps; a mip level chosen from the chunk's
    depth) is warped by the exact plane-to-canvas homography (in bands clipped to the chunk's
    quad, replicated border) and copied in under the quad's rasterised outline, the same outline
-   the bench mask of the truth uses.
+   the bench mask of the truth uses. Textures are kept as BGRA for the faster 4-channel warp.
 4. Sun glare: a blob around the direction of the specular reflection -r, r = 2(n.s)n - s, added
    on module pixels only.
 5. Lens distortion: ``cv2.remap`` with maps precomputed once (distorted pixel -> canvas pixel by
    iterative undistortion), so projected corners (``inspector.camera.project_points``) coincide
-   with the rendered edges; done in bands of 16 rows (`remap_banded`: same pixels, the source
+   with the rendered edges; done in bands of 8 rows (`remap_banded`: same pixels, the source
    rows stay in the cache).
 6. Optional motion blur, then exposure and vignetting in one multiply, then sensor noise from a
    precomputed tile at a per-frame offset (seeded by the renderer seed and ``t_s``).
@@ -32,6 +34,7 @@ masks (distorted like the image).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -49,6 +52,7 @@ _BASE_TEXEL_M = 0.004
 _N_LEVELS = 6
 _NOISE_PAD = 64
 _REMAP_BAND_ROWS = 16  # cv2.remap in bands of rows: the source rows stream through the cache (~2x faster, same pixels)
+_DISTORT_BAND_ROWS = 8  # the final distortion remap: 8-row bands measured ~0.6 ms (7 %) faster than 16
 _BENCH_BAND_PX = 48  # bench warps in bands this thick, each clipped to the quad
 
 
@@ -135,8 +139,9 @@ class Renderer:
             self._ground_levels.append(cv2.pyrDown(self._ground_levels[-1], borderType=cv2.BORDER_WRAP))
         # the levels grown by one wrapped row and column: a bilinear lookup at wrapped coordinates
         # in [0, size) then never leaves the image (OpenCV's fast in-image path, same values as
-        # BORDER_WRAP)
-        self._ground_padded = [cv2.copyMakeBorder(t, 0, 1, 0, 1, cv2.BORDER_WRAP) for t in self._ground_levels]
+        # BORDER_WRAP), kept as BGRA: OpenCV's 4-channel remap is ~30 % faster than the 3-channel one
+        self._ground_padded = [cv2.cvtColor(cv2.copyMakeBorder(t, 0, 1, 0, 1, cv2.BORDER_WRAP), cv2.COLOR_BGR2BGRA)
+                               for t in self._ground_levels]
         s = world.lighting.sun
         self._shadow_factor = world.lighting.ambient / max(gz, 1e-6) if s[2] > 0.02 else 1.0
         # the mean front normal (for the specular direction)
@@ -196,9 +201,9 @@ class Renderer:
                              [0.0, cam.fy / 2, (self._ccy + 0.5) / 2 - 0.5], [0.0, 0.0, 1.0]])
         # per-frame work buffers (kept: no page faults, warm in the cache)
         self._canvas = np.empty((self._ch, self._cw, 3), np.uint8)
-        self._half = np.empty((self._gh, self._gw, 3), np.uint8)
+        self._half = np.empty((self._gh, self._gw, 4), np.uint8)  # BGRA, like the ground tiles
         self._cover = np.empty((self._ch, self._cw), np.uint8)
-        self._shade = np.empty((self._gh, self._gw, 3), np.uint8)
+        self._shade = np.empty((self._gh, self._gw, 4), np.uint8)
         self._erode_kernel = np.ones((3, 3), np.uint8)
         # coarse grid whose resize (INTER_LINEAR, pixel-centre aligned) lands on half-canvas pixels
         nu, nv = (self._gw + 3) // 4, (self._gh + 3) // 4
@@ -284,6 +289,10 @@ class Renderer:
         levels = self._tex_cache.get(key)
         if levels is None:
             base = self._base_texture(chunk, front)
+            if base.dtype == np.uint8 and base.ndim == 3 and base.shape[2] == 3:
+                # BGR textures kept as BGRA: OpenCV's 4-channel warp is ~20 % faster than the
+                # 3-channel one (same per-channel values); `_draw_benches` drops the 4th channel
+                base = cv2.cvtColor(base, cv2.COLOR_BGR2BGRA)
             levels = [(base, chunk.length_m / (base.shape[1] - 1), 0.0, chunk.slope_m / (base.shape[0] - 1), 0.0)]
             self._tex_cache[key] = levels
         while len(levels) <= level:
@@ -366,10 +375,9 @@ class Renderer:
         # which can differ from this whole-canvas fill by a pixel along clipped edges
         cover = cv2.erode(cover, self._erode_kernel)  # (the unshrunk union serves the glare)
         # per band of 2 * band canvas rows and per canvas column: 255 only when no ground pixel
-        # (INTER_AREA over whole blocks averages, so any ground pixel pulls the mean below 255)
         nb_full = self._ch // (2 * band)
         col_min = np.empty((n_bands, self._cw), np.uint8)
-        col_min[:nb_full] = cv2.resize(cover[:nb_full * 2 * band], (self._cw, nb_full), interpolation=cv2.INTER_AREA)
+        col_min[:nb_full] = cover[:nb_full * 2 * band].reshape(nb_full, 2 * band, self._cw).min(axis=1)
         if nb_full < n_bands:
             col_min[nb_full:] = cv2.reduce(cover[nb_full * 2 * band:], 0, cv2.REDUCE_MIN)
         ground_col = col_min < 255  # (n_bands, cw)
@@ -451,7 +459,7 @@ class Renderer:
                   & (v.max(axis=1) >= 0) & (v.min(axis=1) <= self._gh))
             polys = np.round(np.stack([u[ok], v[ok]], axis=2) * 16).astype(np.int32)  # (K, 4, 2)
             for poly in polys:
-                cv2.fillConvexPoly(shade, poly, (val, val, val), cv2.LINE_AA, shift=4)
+                cv2.fillConvexPoly(shade, poly, (val, val, val, val), cv2.LINE_AA, shift=4)
             if len(polys):
                 shade = cv2.blur(shade, (3, 3))
                 cv2.multiply(half, shade, dst=half, scale=1.0 / 255.0)
@@ -465,7 +473,8 @@ class Renderer:
                 sx0, sx1 = max(x0 - 1, 0), min(x1 + 1, gw)
                 blk = cv2.resize(half[sy0:sy1, sx0:sx1], (2 * (sx1 - sx0), 2 * (sy1 - sy0)),
                                  interpolation=cv2.INTER_LINEAR)
-                canvas[2 * y0:2 * y1, 2 * x0:2 * x1] = blk[2 * (y0 - sy0):2 * (y1 - sy0), 2 * (x0 - sx0):2 * (x1 - sx0)]
+                cv2.cvtColor(blk[2 * (y0 - sy0):2 * (y1 - sy0), 2 * (x0 - sx0):2 * (x1 - sx0)], cv2.COLOR_BGRA2BGR,
+                             dst=canvas[2 * y0:2 * y1, 2 * x0:2 * x1])
         # sky above (and haze near) the horizon: pixels whose ray does not go down enough
         up_c = r_cw @ np.array([0.0, 0.0, 1.0])
         eps = height / 1500.0
@@ -502,7 +511,7 @@ class Renderer:
             # times slower) only in bands clipped to the quad, then copy in under the quad's
             # rasterised outline (the same outline `_bench_mask` fills; rasterised over the whole
             # box: a polygon clipped to each band would rasterise a few edge pixels differently)
-            tile = np.empty((y1 - y0, x1 - x0) + canvas.shape[2:], canvas.dtype)
+            tile = np.empty((y1 - y0, x1 - x0) + tex.shape[2:], tex.dtype)
             for bx0, by0, bx1, by1 in quad_bands(q, x0, y0, x1, y1, _BENCH_BAND_PX, 2.0):
                 hb = h.copy()
                 hb[0] -= bx0 * hb[2]
@@ -512,6 +521,8 @@ class Renderer:
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             pts = (np.round(q * 16).astype(np.int32) - (16 * x0, 16 * y0)).astype(np.int32)
             cv2.fillConvexPoly(mask, pts, 255, lineType=cv2.LINE_8, shift=4)
+            if tile.ndim == 3 and tile.shape[2] == 4 and canvas.shape[2] == 3:
+                tile = cv2.cvtColor(tile, cv2.COLOR_BGRA2BGR)
             cv2.copyTo(tile, mask, canvas[y0:y1, x0:x1])
 
     def _draw_glare(self, pose: Pose, canvas: np.ndarray, bench_mask: np.ndarray | None, strength: float,
@@ -697,7 +708,7 @@ def _wrap_inplace(a: np.ndarray, period: int) -> None:
 
 
 def remap_banded(src: np.ndarray, map1: np.ndarray, map2: np.ndarray | None, interpolation: int,
-                 border_mode: int, dst: np.ndarray | None = None, band_rows: int = _REMAP_BAND_ROWS) -> np.ndarray:
+                 border_mode: int, dst: np.ndarray | None = None, band_rows: int = _DISTORT_BAND_ROWS) -> np.ndarray:
     """`cv2.remap` done in horizontal bands of `band_rows` output rows.
 
     Pixel-identical to one `cv2.remap` call (each output pixel depends only on its own map
@@ -736,39 +747,37 @@ def quad_bands(quad_px: np.ndarray, x0: int, y0: int, x1: int, y1: int, band_px:
     -------
     list of (bx0, by0, bx1, by1) boxes (exclusive ends) inside the given box
     """
-    q = np.asarray(quad_px, float)
+    q = [(float(u), float(v)) for u, v in np.asarray(quad_px, float)]
     rows = (x1 - x0) >= (y1 - y0)
     if not rows:  # work in transposed coordinates
-        q = q[:, ::-1]
+        q = [(v, u) for u, v in q]
         x0, y0, x1, y1 = y0, x0, y1, x1
-    starts = np.arange(y0, y1, band_px)
-    ends = np.minimum(starts + band_px, y1)
-    lo = starts - margin_px
-    hi = ends - 1 + margin_px
-    pa, pb = q, np.roll(q, -1, axis=0)  # the 4 edges pa -> pb
-    dy = pb[:, 1] - pa[:, 1]
-    flat = np.abs(dy) < 1e-9
-    dys = np.where(flat, 1.0, dy)
-    ta = (lo[:, None] - pa[None, :, 1]) / dys[None, :]
-    tb = (hi[:, None] - pa[None, :, 1]) / dys[None, :]
-    tmin, tmax = np.minimum(ta, tb), np.maximum(ta, tb)
-    hit = (tmax >= 0.0) & (tmin <= 1.0)
-    t0, t1 = np.clip(tmin, 0.0, 1.0), np.clip(tmax, 0.0, 1.0)
-    in_slab = (pa[None, :, 1] >= lo[:, None]) & (pa[None, :, 1] <= hi[:, None])
-    hit = np.where(flat[None, :], in_slab, hit)
-    t0 = np.where(flat[None, :], 0.0, t0)
-    t1 = np.where(flat[None, :], 1.0, t1)
-    dx = (pb - pa)[None, :, 0]
-    xa, xb = pa[None, :, 0] + t0 * dx, pa[None, :, 0] + t1 * dx
-    xmin = np.where(hit, np.minimum(xa, xb), np.inf).min(axis=1)
-    xmax = np.where(hit, np.maximum(xa, xb), -np.inf).max(axis=1)
+    edges = [(q[i], q[(i + 1) % 4]) for i in range(4)]  # the 4 edges pa -> pb
     out = []
-    for k in np.flatnonzero(xmax >= xmin):
-        bx0 = max(int(np.floor(xmin[k] - margin_px)), x0)
-        bx1 = min(int(np.ceil(xmax[k] + margin_px)) + 1, x1)
+    for start in range(y0, y1, band_px):  # plain Python: ~10 bands x 4 edges, faster than numpy
+        end = min(start + band_px, y1)
+        lo, hi = start - margin_px, end - 1 + margin_px
+        xmin, xmax = math.inf, -math.inf
+        for (ax, ay), (bx, by) in edges:
+            dy = by - ay
+            if abs(dy) < 1e-9:  # horizontal edge: in the slab or not
+                if not (lo <= ay <= hi):
+                    continue
+                t0, t1 = 0.0, 1.0
+            else:
+                ta, tb = (lo - ay) / dy, (hi - ay) / dy
+                tmin, tmax = min(ta, tb), max(ta, tb)
+                if tmax < 0.0 or tmin > 1.0:
+                    continue
+                t0, t1 = min(max(tmin, 0.0), 1.0), min(max(tmax, 0.0), 1.0)
+            xa, xb = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
+            xmin, xmax = min(xmin, xa, xb), max(xmax, xa, xb)
+        if xmax < xmin:
+            continue
+        bx0 = max(math.floor(xmin - margin_px), x0)
+        bx1 = min(math.ceil(xmax + margin_px) + 1, x1)
         if bx1 > bx0:
-            b = (bx0, int(starts[k]), bx1, int(ends[k]))
-            out.append(b if rows else (b[1], b[0], b[3], b[2]))
+            out.append((bx0, start, bx1, end) if rows else (start, bx0, end, bx1))
     return out
 
 
