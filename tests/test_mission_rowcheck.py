@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import types
 
 import pytest
 
@@ -35,21 +36,26 @@ def test_row_check_moves_the_ids_to_the_row_really_seen(tmp_path):
         # the anchor can also land on the right row (a fresh-clone CI run: after the bounded search
         # the bench end was associated on row 1, vision offset [3.9, -4.2, 1.0] m): then the check
         # must keep it, and the truth says every id was right from the anchor on
-        assert s["association_id_accuracy"] >= 0.99, (chk, s["association_id_accuracy"])
+        assert s["provisional_id_accuracy"] >= 0.99, (chk, s["provisional_id_accuracy"])
     else:
         assert chk[0]["shift"] == -1, chk  # the ids moved to row 0, the row in view
         assert "row 1 row check: the association labelled row 0 as row 1" in ev
+        # the anchor's ids, marked provisional until the check, were the neighbouring row's
+        assert s["provisional_id_accuracy"] < 0.5, (chk, s["provisional_id_accuracy"])
+    # from the check on the ids are final, and right
+    assert s["association_id_accuracy"] >= 0.99, (chk, s["association_id_accuracy"])
     assert s["modules_with_verified_patch"] >= 0.95 * s["modules_total"], coverage_failure(out, s)
     assert s["modules_with_wrong_patch"] == 0, coverage_failure(out, s)
 
 
 class _Ctl:
-    """What `AnchorRowCheck.run` reads of a MissionController before it skips."""
+    """What `AnchorRowCheck.run` reads (and writes) of a MissionController before it skips."""
 
     def __init__(self):
         self._fixed_mount = True
         self.events = []
-        self.sh = self.pipeline = None
+        self.sh = None
+        self.pipeline = types.SimpleNamespace(ids_provisional=True)
 
     def event(self, text, level=logging.INFO):
         self.events.append((text, level))
@@ -67,6 +73,7 @@ def test_row_check_skipped_without_a_gimbal():
     assert rec["shift"] == 0 and rec["frames"] == 0 and "cannot tilt" in rec["reason"], rec
     assert len(ctl.events) == 1 and "row 1 row check: skipped (no gimbal" in ctl.events[0][0]
     assert ctl.events[0][1] == logging.WARNING
+    assert ctl.pipeline.ids_provisional is False  # nothing will check the ids: they are final
 
 
 @pytest.mark.parametrize("kw", [{"tilts_deg": ()}, {"tilts_deg": (-50.0,)}, {"frames": 0}, {"tilt_s": 0.0}])

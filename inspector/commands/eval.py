@@ -102,7 +102,8 @@ def read_detections(run: Path):
         frames.append(f)
         mods = d.get("modules", [])
         quads[f] = np.array([m["corners_px"] for m in mods], float).reshape(-1, 4, 2)
-        ids[f] = [m.get("module_id") for m in mods]
+        # a sim/fly frame whose ids wait for the row check is not associated yet (DESIGN.md: null)
+        ids[f] = [None if d.get("ids_provisional") else m.get("module_id") for m in mods]
         gaps[f] = np.array([[g["u_px"], g["v_px"]] for g in d.get("gaps", [])], float).reshape(-1, 2)
         lo = dict(d.get("localization", {}))
         lo.setdefault("timings_ms", {})

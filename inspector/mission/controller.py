@@ -799,6 +799,7 @@ class MissionController:
         # 2. anchor confirmation: bench end seen where expected for N frames, else search, else abort
         init = "end" if rp.anchor_type == "bench_end" else "any"
         self.pipeline.start_row(rp, init=init)  # association starts here, with the bench end in view
+        self.pipeline.ids_provisional = self._row_check is not None and not self._fixed_mount
         self.set_phase(f"anchor row {rp.row}")
         self.monitor.set_vision_required(False)
         conf = AnchorConfirmation(self.p.anchor_frames)

@@ -284,6 +284,10 @@ class FramePipeline:
         self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
         self.n_reanchors = 0
         self.n_reacquires = 0  # fresh associators allowed to initialise at gaps/ends after the anchor
+        # the row's ids are not verified yet (a row check follows the anchor): detections.jsonl marks the
+        # frame "ids_provisional" and the sim's truth check scores those ids apart. The anchor labels a
+        # row by GNSS + model; with their error over half the row pitch it labels the neighbouring row
+        self.ids_provisional = False
         self._assoc_params: AssociationParams | None = None
         self._anchored = False  # the association had ids in this row (an anchor was seen)
         self.anchor_confirmed = False  # the controller confirmed the row's anchor (`confirm_anchor`)
@@ -304,6 +308,7 @@ class FramePipeline:
         self._ref = None
         self._n_rejected = 0
         self._unseeded_since_s = None
+        self.ids_provisional = False
         self._recent_dt_s = []
         self._frame_dt_s = None
         self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
@@ -511,7 +516,8 @@ class FramePipeline:
         if self.run is not None:
             self.run.detections(frame.index, frame.t_s, fd, ids, tracks, gaps, bench_end,
                                 extra={"status": est.status, "reason": est.reason,
-                                       "association": a.status if a is not None else "none"})
+                                       "association": a.status if a is not None else "none",
+                                       **({"ids_provisional": True} if self.ids_provisional else {})})
             if est.pose is not None:
                 self.run.pose(frame.index, frame.t_s, est.pose, "kalman", est.eps_r_px, est.n_points)
             if est.pose_pnp is not None:

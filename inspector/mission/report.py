@@ -214,7 +214,9 @@ def truth_check(run_dir: Path, match_px: float = 20.0) -> dict:
 
     A detection with a module id is matched to the truth module whose visible quad centre is
     nearest (within `match_px`); a patch (patches.csv: module id, frame) is *verified* when the
-    detection carrying that id in that frame is the image of that very module.
+    detection carrying that id in that frame is the image of that very module. Frames marked
+    ``ids_provisional`` (the anchor's ids before the row check verified the row; no patch is saved
+    from them) are scored apart: ``provisional_id_accuracy``.
     """
     import csv
     from collections import defaultdict
@@ -228,7 +230,7 @@ def truth_check(run_dir: Path, match_px: float = 20.0) -> dict:
         for r in csv.DictReader(fh):
             c = np.array([float(r[k]) for k in ("u0", "v0", "u1", "v1", "u2", "v2", "u3", "v3")]).reshape(4, 2)
             vis[int(r["frame"])][r["module_id"]] = c.mean(axis=0)
-    good = bad = 0
+    good = bad = p_good = p_bad = 0
     right: dict[tuple[int, str], bool] = {}
     with open(run_dir / "detections.jsonl") as fh:
         for line in fh:
@@ -247,6 +249,10 @@ def truth_check(run_dir: Path, match_px: float = 20.0) -> dict:
                 if dist[k] > match_px:
                     continue
                 ok = ids[k] == m["module_id"]
+                if d.get("ids_provisional"):
+                    p_good += ok
+                    p_bad += not ok
+                    continue
                 good += ok
                 bad += not ok
                 right[(f, m["module_id"])] = ok
@@ -264,5 +270,7 @@ def truth_check(run_dir: Path, match_px: float = 20.0) -> dict:
                 elif key in right:
                     wrong.add(r["module_id"])
     return {"association_id_accuracy": round(good / (good + bad), 4) if good + bad else None,
-            "associations_scored": good + bad, "modules_with_verified_patch": len(verified),
+            "associations_scored": good + bad,
+            "provisional_id_accuracy": round(p_good / (p_good + p_bad), 4) if p_good + p_bad else None,
+            "provisional_associations_scored": p_good + p_bad, "modules_with_verified_patch": len(verified),
             "modules_with_wrong_patch": len(wrong - verified)}

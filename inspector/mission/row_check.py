@@ -288,6 +288,7 @@ class AnchorRowCheck:
             return await self._run(ctl, rp, what, rec)
         finally:
             rec["duration_s"] = round(time.monotonic() - t_start, 2)
+            ctl.pipeline.ids_provisional = False  # checked (or the check was skipped: nothing more to wait for)
 
     async def _run(self, ctl, rp, what: str, rec: dict) -> bool:
         from inspector.mission.reinspect_flight import CloseupFrames
