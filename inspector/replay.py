@@ -353,14 +353,35 @@ def unet_width_for(options: ReplayOptions, det_section, cam: CameraModel,
                f"net px at width {w} (minimum {MIN_SHORT_SIDE_NET_PX:g})")
 
 
+def unet_model_for(camera: str) -> str:
+    """Manifest entry of the U-Net for a flight's camera (flight.toml `camera`): "unet_thermal"
+    (trained on 8-bit thermal views) for "thermal", else the RGB "unet"."""
+    return "unet_thermal" if camera == "thermal" else "unet"
+
+
+def thermal_unet_sizes(options: ReplayOptions, det_section, weights_dir: Path | None) -> dict:
+    """UNetDetector sizes of the thermal U-Net: its manifest content aspect (5:4, the 640x512
+    camera) at --unet-width / detector.unet_input_width; "auto" (calibrated on RGB module sizes)
+    keeps the manifest's own width."""
+    from inspector.vision.unet import unet_sizes
+    from inspector.weights import load_manifest
+
+    e = load_manifest(weights_dir).entry(unet_model_for("thermal"))
+    want = options.unet_width if options.unet_width is not None else det_section.unet_input_width
+    width = e.content_width if want == "auto" else int(want)
+    return unet_sizes(width, aspect=(e.content_width, e.content_height))
+
+
 def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, det_section,
                    edge_kwargs: dict | None = None,
-                   unet_short_px: float | None = None) -> tuple[Callable, dict]:
+                   unet_short_px: float | None = None, camera: str = "rgb") -> tuple[Callable, dict]:
     """(detect(frame, image) -> Detections, weights sha256 by model) for the chosen method.
 
     `cam` is the camera of the images the detector gets (the cropped one with --crop).
     `edge_kwargs`: extra EdgeDetector arguments (module_size_m, preset) for the edge method.
     `unet_short_px`: expected module short side [px] in those images, for the "auto" U-Net width.
+    `camera`: the flight's camera (flight.toml); "thermal" selects the thermal U-Net
+    (:func:`unet_model_for`).
     For the U-Net the returned dict also holds "unet_input": "WxH (how it was chosen)".
     """
     from inspector.vision.detector import make_detector
@@ -380,19 +401,24 @@ def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, d
             false_positives_per_frame=options.truth_fp_per_frame, seed=options.truth_seed), roi)
         return det.detect_frame, shas
     if name in ("unet", "yolo"):
-        ok, info = weights_available(name, wdir)
+        model = unet_model_for(camera) if name == "unet" else name
+        ok, info = weights_available(model, wdir)
         if not ok:
             raise InspectorError(f"replay --detector {name}: {info}")
-        shas[name] = info
+        shas[model] = info
         manifest = None if wdir is None else Path(wdir) / "manifest.toml"
         kw: dict[str, Any] = {}
-        if name == "unet":
+        if name == "unet" and model == "unet":
             from inspector.vision.unet import unet_sizes
 
             width, how = unet_width_for(options, det_section, cam, unet_short_px)
             kw = unet_sizes(width)
             shas["unet_input"] = f"{kw['input_size'][0]}x{kw['input_size'][1]} ({how})"
-        det = make_detector(name, manifest=manifest, threads=options.threads, **kw)
+        elif name == "unet":
+            kw = thermal_unet_sizes(options, det_section, wdir)
+            shas["unet_input"] = f"{kw['input_size'][0]}x{kw['input_size'][1]} ({model})"
+        det = make_detector(name, manifest=manifest, threads=options.threads, **kw,
+                            **({"model": model} if name == "unet" else {}))
         return (lambda frame, image: det.detect(image)), shas
     # edge
     mask_fn = None
@@ -495,10 +521,12 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
     secs, cfg_toml = _config_sections(options.config)
     pipe_cam = cropped_camera(cam, crop_roi(cam.width, cam.height, options.crop)) if options.crop > 0 else cam
     m0 = plant.modules[int(plant.row_modules(row)[0])]  # the edge method's aspect/corner model
-    edge_kwargs = {"module_size_m": (float(m0.width_m), float(m0.height_m)),
-                   "preset": "thermal" if flight.meta.get("camera") == "thermal" else "rgb"}
-    unet_short_px = row_view_short_px(flight, plant, row, pipe_cam, in_span) if options.detector == "unet" else None
-    detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"], edge_kwargs, unet_short_px)
+    camera = "thermal" if flight.meta.get("camera") == "thermal" else "rgb"
+    edge_kwargs = {"module_size_m": (float(m0.width_m), float(m0.height_m)), "preset": camera}
+    unet_short_px = (row_view_short_px(flight, plant, row, pipe_cam, in_span)
+                     if options.detector == "unet" and camera == "rgb" else None)
+    detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"], edge_kwargs, unet_short_px,
+                                  camera)
     unet_input = shas.pop("unet_input", None)
     pipe = ReplayPipeline(plant, cam, row, direction, detect, options, secs)
 
@@ -568,5 +596,6 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
 
 __all__ = ["ReplayOptions", "ReplayPipeline", "ReplaySummary", "FrameResult", "replay_flight", "select_frames",
            "crop_roi", "cropped_camera", "flight_direction", "build_detector",
-           "unet_width_for", "typical_view_position", "row_view_short_px", "weights_available", "DETECTORS",
+           "unet_width_for", "unet_model_for", "thermal_unet_sizes", "typical_view_position", "row_view_short_px",
+           "weights_available", "DETECTORS",
            "FILTERS"]

@@ -39,6 +39,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="label erosion per side as a fraction of each module's width (0 = fixed --erode-px)")
     parser.add_argument("--far-weight", type=float, default=1.0,
                         help="sampling weight of training views from >= 18 m (index.csv distance_m)")
+    parser.add_argument("--content", default=None,
+                        help="unet: network content size WxH (default 480x270, the 16:9 RGB frame; "
+                             "thermal 640x512 frames: 480x384); the input pads each side to a multiple of 16")
     parser.add_argument("--max-images", type=int, default=None, help="use at most this many images")
     parser.add_argument("--data-note", default="", help="free text describing the data for the manifest")
     parser.add_argument("--synthetic", type=int, default=0,
@@ -76,6 +79,16 @@ def run(args: argparse.Namespace) -> int:
     from inspector.train.card import write_model_card, write_manifest
     from inspector.train.loop import TrainConfig, train_segmenter
 
+    content = None
+    if args.content is not None:
+        try:
+            content = tuple(int(v) for v in str(args.content).lower().split("x"))
+            if len(content) != 2 or min(content) < 32 or max(content) > 1920:
+                raise ValueError
+        except ValueError:
+            raise InspectorError(f"--content {args.content!r}: expected WxH with sides in [32, 1920] (e.g. 480x384)") from None
+        if args.kind != "unet":
+            raise InspectorError("--content is for unet only")
     crop = None
     if str(args.crop).lower() != "none":
         try:
@@ -83,13 +96,15 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             raise InspectorError(f"--crop {args.crop!r}: expected WxH (e.g. 256x144) or none") from None
         iw, ih = (480, 272) if args.kind == "unet" else (400, 240)
+        if content is not None:
+            iw, ih = -(-content[0] // 16) * 16, -(-content[1] // 16) * 16
         if cw % 16 or ch % 16 or not (16 <= cw <= iw and 16 <= ch <= ih):
             raise InspectorError(f"--crop {args.crop}: W and H must be multiples of 16 within {iw}x{ih}")
         crop = (cw, ch)
     cfg = TrainConfig(kind=args.kind, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                       threads=args.threads, max_images=args.max_images, crop_wh=crop,
                       out_stride=args.out_stride, erode_frac=args.erode_frac, erode_px=args.erode_px,
-                      far_weight=args.far_weight)
+                      far_weight=args.far_weight, content_wh=content)
     command = "inspector " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["train"] \
         else f"inspector train {args.kind} --data {data} --out {args.out} --epochs {args.epochs} --seed {args.seed}"
     result = train_segmenter(data, args.out, cfg, command)

@@ -56,7 +56,7 @@ def _match(dets, quads, min_iou: float = 0.5) -> tuple[int, list[float]]:
 
 
 def calibrate_postprocess(onnx_path: str | Path, files, grow0: float, frac0: float,
-                          thresholds=THRESHOLDS, log=print) -> dict:
+                          thresholds=THRESHOLDS, log=print, content_wh: tuple[int, int] | None = None) -> dict:
     """Choose threshold, grow_px and grow_frac on `files` (validation samples).
 
     Parameters
@@ -65,6 +65,7 @@ def calibrate_postprocess(onnx_path: str | Path, files, grow0: float, frac0: flo
     files : validation :class:`inspector.train.data.SampleFiles`
     grow0, frac0 : growth implied by the label erosion [mask px], [-] (centre of the grid)
     thresholds : mask thresholds tried [-]
+    content_wh : the net's content size (w, h) (None: 16:9 of the export input, the RGB nets)
 
     Returns
     -------
@@ -75,7 +76,7 @@ def calibrate_postprocess(onnx_path: str | Path, files, grow0: float, frac0: flo
 
     from inspector.vision.unet import UNetDetector
 
-    det = UNetDetector(weights=onnx_path, threads=1)
+    det = UNetDetector(weights=onnx_path, threads=1, content_size=content_wh)
     cache = []
     for f in files:
         img = cv2.imread(str(f.image), cv2.IMREAD_COLOR)
@@ -159,16 +160,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="the training folder the model was trained on")
     ap.add_argument("--out", type=Path, required=True, help="folder with manifest.toml and unet.onnx")
+    ap.add_argument("--model", default="unet", help="manifest entry to calibrate (default unet)")
     a = ap.parse_args()
     man = a.out / "manifest.toml"
-    entry = tomllib.loads(man.read_text())["models"]["unet"]
+    entry = tomllib.loads(man.read_text())["models"][a.model]
     t = entry["training"]
     files = validation_files(a.data, int(t["seed"]))
     frac = float(entry["postprocess"].get("grow_frac", 0.0))
     onnx_path = a.out / entry["file"]
     if "threshold_offset" in t:
         raise SystemExit(f"{man}: already calibrated (threshold folded into {onnx_path.name})")
-    res = calibrate_postprocess(onnx_path, files, float(entry["postprocess"]["grow_px"]), frac)
+    res = calibrate_postprocess(onnx_path, files, float(entry["postprocess"]["grow_px"]), frac,
+                                content_wh=(int(entry["content_width"]), int(entry["content_height"])))
     offset = fold_threshold(onnx_path, res["threshold"], 0.8)
     from inspector.weights import sha256_file
 
@@ -179,8 +182,9 @@ def main() -> None:
                         val_success_per_raw_threshold=str(res["per_threshold"]))
     t["threshold_offset"] = offset
     t["calibrated_raw_threshold"] = res["threshold"]
-    t["postprocess_calibration"] = f"python -m inspector.train.calibrate --data {a.data} --out {a.out}"
-    write_manifest_entry(man, "unet", entry)
+    t["postprocess_calibration"] = (f"python -m inspector.train.calibrate --data {a.data} --out {a.out}"
+                                    + (f" --model {a.model}" if a.model != "unet" else ""))
+    write_manifest_entry(man, a.model, entry)
     write_model_card(a.out)
     print(res)
 

@@ -256,6 +256,8 @@ def main() -> None:
     ap.add_argument("--unet-width", default="480", metavar="W|auto",
                     help="U-Net input width [px] (multiple of 16) or auto (per folder, from its GNSS track "
                          "and plant, as `inspector replay --unet-width auto`)")
+    ap.add_argument("--model", default="unet",
+                    help="U-Net manifest entry (unet_thermal: the thermal net, at its manifest content aspect)")
     a = ap.parse_args()
     from inspector.vision.detector import make_detector
 
@@ -268,12 +270,19 @@ def main() -> None:
         if a.detector == "unet":
             from inspector.vision.unet import unet_sizes
 
-            width = unet_width_of_folder(f, a.unet_width)
-            extra = unet_sizes(width)
+            if a.model == "unet":
+                extra = unet_sizes(unet_width_of_folder(f, a.unet_width))
+            else:
+                from inspector.weights import load_manifest
+
+                e = load_manifest(a.weights).entry(a.model)
+                width = e.content_width if a.unet_width == "auto" else int(a.unet_width)
+                extra = {**unet_sizes(width, aspect=(e.content_width, e.content_height)), "model": a.model}
         det = make_detector(a.detector, **kw, **extra)
         r = evaluate_folder(f, det, a.every, a.max_frames)
         if extra:
             r["unet_input"] = list(extra["input_size"])
+            r["model"] = a.model
         res.append(r)
     print(json.dumps(res, indent=1))
 

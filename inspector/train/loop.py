@@ -42,6 +42,7 @@ class TrainConfig:
     erode_frac: float = 0.0  # > 0: label erosion per side = max(erode_px, erode_frac * module width)
     erode_px: float | None = None  # label erosion per side [content px]; None = SPECS default
     far_weight: float = 1.0  # sampling weight of images with index.csv distance_m >= 18 m
+    content_wh: tuple[int, int] | None = None  # net content (w, h); None = SPECS (thermal 640x512: 480x384)
 
 
 def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, command: str,
@@ -55,6 +56,9 @@ def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig,
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     content_wh, input_wh, erode_px = SPECS[cfg.kind]
+    if cfg.content_wh is not None:
+        content_wh = cfg.content_wh
+        input_wh = (-(-content_wh[0] // 16) * 16, -(-content_wh[1] // 16) * 16)
     if cfg.erode_px is not None:
         erode_px = cfg.erode_px
     stride = cfg.out_stride
@@ -125,8 +129,8 @@ def train_segmenter(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig,
     if cfg.kind == "unet":
         if cfg.erode_frac > 0:  # per side r*s of the true width s; the detected one is (1-2r)s
             grow_frac = cfg.erode_frac / (1 - 2 * cfg.erode_frac)
-        grow_px, grow_frac = calibrate_grow(onnx_path, val_files, grow_px, grow_frac)
-        metrics.update(validate_detector(onnx_path, val_files, grow_px, grow_frac))
+        grow_px, grow_frac = calibrate_grow(onnx_path, val_files, grow_px, grow_frac, content_wh)
+        metrics.update(validate_detector(onnx_path, val_files, grow_px, grow_frac, content_wh))
         metrics["grow_px"] = grow_px
         metrics["grow_frac"] = grow_frac
     (out_dir / f"{cfg.kind}.history.json").write_text(json.dumps(history, indent=1))
@@ -178,14 +182,15 @@ def _match(dets, quads, min_iou=0.5) -> tuple[int, int]:
     return found, len(dets) - len(used)
 
 
-def calibrate_grow(onnx_path: Path, files, grow0: float, frac0: float = 0.0) -> tuple[float, float]:
+def calibrate_grow(onnx_path: Path, files, grow0: float, frac0: float = 0.0,
+                   content_wh: tuple[int, int] | None = None) -> tuple[float, float]:
     """Rectangle growth ``(grow_px [mask px], grow_frac [-])`` that maximises the mean IoU of the
     matched detections on `files` (grid around the values implied by the label erosion)."""
     from inspector.vision.postprocess import quad_iou
     from inspector.vision.unet import UNetDetector
     import cv2
 
-    det = UNetDetector(weights=onnx_path, threads=1)
+    det = UNetDetector(weights=onnx_path, threads=1, content_size=content_wh)
     cache = []
     for f in files[:30]:
         img = cv2.imread(str(f.image), cv2.IMREAD_COLOR)
@@ -207,12 +212,13 @@ def calibrate_grow(onnx_path: Path, files, grow0: float, frac0: float = 0.0) -> 
     return round(best[0], 2), round(best[1], 3)
 
 
-def validate_detector(onnx_path: Path, files, grow_px: float, grow_frac: float = 0.0) -> dict:
+def validate_detector(onnx_path: Path, files, grow_px: float, grow_frac: float = 0.0,
+                      content_wh: tuple[int, int] | None = None) -> dict:
     """Detection success (IoU >= 0.5 with the instance's rectangle) through the runtime detector."""
     from inspector.vision.unet import UNetDetector
     import cv2
 
-    det = UNetDetector(weights=onnx_path, threads=1, grow_px=grow_px, grow_frac=grow_frac)
+    det = UNetDetector(weights=onnx_path, threads=1, grow_px=grow_px, grow_frac=grow_frac, content_size=content_wh)
     found = possible = 0
     for f in files:
         img = cv2.imread(str(f.image), cv2.IMREAD_COLOR)
