@@ -84,3 +84,31 @@ def test_rate_limiter_bounds_setpoint_jumps():
     lim(0.0, np.zeros(3))
     out = lim(0.05, np.array([10.0, 0, 0]))
     assert out[0] == pytest.approx(0.05)
+
+
+def test_row_progress_watch_follows_a_slower_row_and_catches_a_stall():
+    """The row time limit follows the progress: a row flown at half its start speed (processing
+    rate fell) completes although it passes the start limit; a vehicle that stops is caught after
+    the stall time; a creeping one by the cap (the whole row at 0.3 m/s)."""
+    import pytest
+
+    from inspector.errors import InspectorError
+    from inspector.mission.controller import RowProgressWatch
+
+    length, v0 = 100.0, 2.0
+    w = RowProgressWatch(length, v0, factor=3.0, stall_s=60.0, t0_s=0.0, what="row 1")
+    assert w.limit_s == pytest.approx(3.0 * 100.0 / 2.0 + 30.0)
+    t = 0.0
+    while t <= 200.0:  # at 0.5 m/s the row takes 200 s, past the start limit of 180 s: no error
+        w.update(0.5 * t, 1.0, t)
+        t += 0.5
+    w = RowProgressWatch(length, v0, 3.0, 60.0, 0.0, "row 1")
+    for t in range(0, 30):
+        w.update(float(t), 1.0, float(t))
+    with pytest.raises(InspectorError, match="no progress along the row for 60 s"):
+        for t in range(30, 200):
+            w.update(29.0, 1.0, float(t))  # stopped at 29 m
+    w = RowProgressWatch(length, v0, 3.0, 60.0, 0.0, "row 1")
+    with pytest.raises(InspectorError, match="not reached within 1030 s"):
+        for k in range(0, 4000):  # 0.6 m every 30 s: progress, but far below 0.3 m/s
+            w.update(0.6 * k, 1.0, 30.0 * k)

@@ -190,6 +190,7 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
     pipe.start_row(rp, init="end")
     rng = np.random.default_rng(3)
     ok = bad = 0
+    notes: list[str] = []
     from inspector.frames import Frame
     from inspector.types import Detections
 
@@ -200,7 +201,8 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
         img = scenes.render(plant, cam, pose, seed=k)
         det.next = Detections(tuple(scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=0.03, n_false=1,
                                                                  cam=cam)), {}, "given")
-        pipe.process(Frame(k, 100.0 + k * dt_s, img), hist.at(100.0 + k * dt_s), save_patches=False)
+        res = pipe.process(Frame(k, 100.0 + k * dt_s, img), hist.at(100.0 + k * dt_s), save_patches=False)
+        notes.append(res.note)
         if k == confirm_at:
             pipe.confirm_anchor()  # what the controller does once the bench end was seen in 3 frames
         a = pipe.last_association
@@ -210,7 +212,8 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
         if k == skip.stop and inits_after_gap is not None:
             inits_after_gap.append(pipe.associator.p.init)
     if out is not None:
-        out.update(n_reanchors=pipe.n_reanchors, n_reacquires=pipe.n_reacquires)
+        out.update(n_reanchors=pipe.n_reanchors, n_reacquires=pipe.n_reacquires,
+                   n_rejected=pipe.n_reacquire_rejected, notes=[n for n in notes if n])
     return ok, bad, pipe.n_reanchors
 
 
@@ -263,6 +266,45 @@ def test_pipeline_reacquires_at_the_bench_end_when_the_dead_reckoning_is_ambiguo
                                            score_from=15, out=c)
     assert c["n_reacquires"] == 1 and n_re == 0, c
     assert ok >= 60 and bad == 0, (ok, bad)
+    assert any("ids again after" in n and "(from a bench gap or end)" in n for n in c["notes"]), c["notes"]
+
+
+def test_a_reacquisition_far_from_the_predicted_pose_is_ignored(world):
+    """The same stall with the dead-reckoned pose 3.5 columns off: no seed (ambiguous), and the
+    bench-end initialisation, though right here, disagrees with the prediction by more than
+    `reacquire_max_cols`, so it is ignored every time (the check cannot tell which is wrong; a false
+    gap on PPA2 initialised ids 2-17 columns off): no wrong id, no id at all."""
+    plant, cam = world
+    col_m = float(np.median([plant.modules[i].width_m for i in plant.row_modules(1)]))
+    skip = range(12, 15)
+    c: dict = {}
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, skip, 1.8, n=34,
+                                           vel_bias_m_s=3.5 * col_m / ((len(skip) + 1) / 3.0), score_from=15, out=c)
+    assert c["n_reacquires"] >= 1 and c["n_rejected"] >= 1, c
+    assert any("re-acquisition at a gap/end ignored" in n for n in c["notes"]), c["notes"]
+    assert ok == 0 and bad == 0, (ok, bad)
+
+
+def test_pose_column_offset_measures_ids_against_a_pose(world):
+    """pose_column_offset of a correctly associated frame: 0 for the true pose, 0 or 1 half a column
+    off, 3 for a pose 3 columns off along the row (the ids then read 3 columns behind it)."""
+    from inspector.mission.inspection import pose_column_offset
+
+    plant, cam = world
+    col_m = float(np.median([plant.modules[i].width_m for i in plant.row_modules(1)]))
+    poses = scenes.flight_poses(plant, 1, -6.0, 0.28, 6, standoff_m=16)
+    assoc = Associator(plant, cam, 1, AssociationParams(direction=1, init="end"))
+    rng = np.random.default_rng(2)
+    a = None
+    for k, pose in enumerate(poses):
+        tf = scenes.truth_frame(plant, cam, pose, gap_rows=(1,))
+        dets = scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=0.03, n_false=1, cam=cam)
+        a = assoc.update(k, k / 3.0, dets, scenes.render(plant, cam, pose, seed=k), None)
+    assert assoc.initialised and _score(plant, tf, a)[1] == 0
+    axis = plant.row_axis(1)
+    assert pose_column_offset(assoc, a, pose) == 0.0
+    assert pose_column_offset(assoc, a, _shifted(pose, 0.5 * col_m * axis)) in (-1.0, -0.5, 0.0, 0.5, 1.0)
+    assert abs(pose_column_offset(assoc, a, _shifted(pose, 3.0 * col_m * axis))) == 3.0
 
 
 def test_offset_gate_allows_for_a_gnss_jump_but_is_not_broken_by_a_spurious_one():

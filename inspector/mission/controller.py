@@ -64,7 +64,11 @@ class ControllerParams:
     anchor_timeout_s : time at the anchor view point before the search starts [s]
     anchor_search_m : bounded search: +- this far along the row axis [m]
     anchor_search_s : duration of the search before aborting [s]
-    row_timeout_factor : a row may take this many times its planned duration (+30 s) [-]
+    row_timeout_factor : a row may take this many times its planned duration (+30 s) [-]; the
+        planned duration at the row's start speed, which follows the processing rate
+    row_stall_s : a row without 0.5 m of progress along it for this long is aborted [s] (the
+        processing rate can fall during the row: on a loaded machine a PPA2 row planned at 3.8 m/s
+        started at 1.98 m/s (6 fps) and ran out of its fixed timeout at 96.5 % coverage, still moving)
     land_timeout_s : wait for landed and disarmed [s]
     gnss_loss_land_s : GNSS lost this long in the air -> land [s]
     offset_relock_n : this many consecutive rejected vision offsets re-lock the offset [-]
@@ -102,6 +106,7 @@ class ControllerParams:
     anchor_search_m: float = 4.0
     anchor_search_s: float = 25.0
     row_timeout_factor: float = 3.0
+    row_stall_s: float = 60.0
     land_timeout_s: float = 180.0
     gnss_loss_land_s: float = 5.0
     offset_relock_n: int = 6
@@ -159,6 +164,45 @@ class _Shared:
     proc_fps: float = 0.0
     modules_done: int = 0
     row: int | None = None
+
+
+class RowProgressWatch:
+    """Time limits of a row flown closed loop: `factor` x its duration at the current follower speed
+    (+30 s), extended while the vehicle makes progress (at most `factor` x the row at 0.3 m/s, the
+    slowest follower speed), and `stall_s` without 0.5 m of progress.
+
+    The row speed follows the processing rate, which can fall during the row (CPU load): a fixed
+    limit from the start speed aborted a PPA2 row at 96.5 % coverage while it still moved.
+
+    Parameters
+    ----------
+    length_m : row track length [m]; speed_m_s : speed at the start [m/s]
+    factor : allowed multiple of the duration [-]; stall_s : longest time without progress [s]
+    t0_s : start time [s] (monotonic); what : label of the error messages
+    """
+
+    def __init__(self, length_m: float, speed_m_s: float, factor: float, stall_s: float, t0_s: float,
+                 what: str) -> None:
+        self.length_m, self.factor, self.stall_s, self.what = float(length_m), float(factor), float(stall_s), what
+        self.t0_s = float(t0_s)
+        self.limit_s = self.factor * self.length_m / max(speed_m_s, 0.3) + 30.0
+        self.cap_s = self.factor * self.length_m / 0.3 + 30.0  # the whole row at the slowest follower speed
+        self.best_m = -math.inf
+        self.t_progress_s = self.t0_s
+
+    def update(self, progress_m: float, speed_m_s: float, now_s: float) -> None:
+        """Raises InspectorError when a limit is exceeded."""
+        if progress_m > self.best_m + 0.5:
+            if math.isfinite(self.best_m):
+                left = max(self.length_m - progress_m, 0.0)
+                self.limit_s = min(max(self.limit_s, now_s - self.t0_s + self.factor * left / max(speed_m_s, 0.3)
+                                       + 30.0), self.cap_s)
+            self.best_m, self.t_progress_s = progress_m, now_s
+        elif now_s - self.t_progress_s > self.stall_s:
+            raise InspectorError(f"{self.what}: no progress along the row for {self.stall_s:.0f} s "
+                                 f"(at {progress_m:.1f} of {self.length_m:.1f} m)")
+        if now_s - self.t0_s > self.limit_s:
+            raise InspectorError(f"{self.what}: not reached within {self.limit_s:.0f} s")
 
 
 class MissionController:
@@ -734,9 +778,15 @@ class MissionController:
         sh.save_patches = True
         self.monitor.set_vision_required(True)
         try:
-            timeout = self.p.row_timeout_factor * track.length_m / max(speed_m_s, 0.3) + 30.0
-            return await self._wait(lambda: sh.follower.done(self.cam_vehicle_now() + self.offset_now()), timeout,
-                                    what)
+            watch = RowProgressWatch(track.length_m, speed_m_s, self.p.row_timeout_factor, self.p.row_stall_s,
+                                     time.monotonic(), what)
+
+            def done() -> bool:
+                here = self.cam_vehicle_now() + self.offset_now()
+                watch.update(track.progress_m(here), sh.follower.speed_m_s, time.monotonic())
+                return sh.follower.done(here)
+
+            return await self._wait(done, math.inf, what)
         finally:
             self.monitor.set_vision_required(False)
             sh.inspecting = False

@@ -280,7 +280,11 @@ class FramePipeline:
         # pose only picks which gap). Measured: a PPA2 flight under CPU load lost vision at 4 fps, the
         # predicted pose stayed 0.2-0.5 columns off and no seed was taken for 5 minutes
         self.reacquire_s = 2.0  # [s]
+        self.reacquire_max_cols = 1.0  # ... and must agree with the predicted pose within this [columns]
+        self.n_reacquire_rejected = 0
+        self._reacquire_note = ""
         self._unseeded_since_s: float | None = None
+        self._seeded_t_s: float | None = None  # frame time of the last seed from a predicted pose
         self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
         self.n_reanchors = 0
         self.n_reacquires = 0  # fresh associators allowed to initialise at gaps/ends after the anchor
@@ -314,7 +318,11 @@ class FramePipeline:
         self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
 
         def assoc(frame, t_s, dets, image, pred):
+            was = self.associator.initialised
             a = self.associator.update(frame, t_s, dets, image, pred)
+            if not was and self.associator.initialised and self._unseeded_since_s is not None \
+                    and self.associator.p.init != "none":
+                a = self._check_reacquired(frame, t_s, dets, image, pred, a)
             self.last_association = a
             return a
 
@@ -340,11 +348,43 @@ class FramePipeline:
         self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init=init))
         self._n_rejected = 0
 
+    def _check_reacquired(self, frame, t_s, dets, image, pred, a):
+        """A re-acquisition at a gap or end must agree with the predicted pose (dead-reckoned from the
+        last accepted vision pose, else the filter's prediction) within `reacquire_max_cols` columns;
+        else it is dropped before PnP and the frame stays without ids. Measured: on a loaded PPA2
+        flight false gaps (missed detections) initialised ids 2-17 columns off, 4553 wrong ids."""
+        pose = self._dead_reckoned(t_s) or pred
+        off = pose_column_offset(self.associator, a, pose) if pose is not None else None
+        if off is not None and abs(off) <= self.reacquire_max_cols:
+            return a
+        self.n_reacquire_rejected += 1
+        self._reacquire_note = ("re-acquisition at a gap/end ignored: "
+                                + ("no predicted pose to check it" if pose is None else
+                                   "too few modules to check it" if off is None else
+                                   f"{off:+.1f} columns from the predicted pose"))
+        self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="none"))
+        return self.associator.update(frame, t_s, dets, image, pred)
+
+    def _dead_reckoned(self, t_s: float) -> Pose | None:
+        """The last accepted vision pose moved by the telemetry displacement since (None without)."""
+        if self._ref is None:
+            return None
+        d = self._moved_since(self._ref[0], t_s)
+        return None if d is None else Pose(self._ref[1].r_world_from_cam, self._ref[1].position_m + d)
+
     def _reacquire_at_anchors(self, t_s: float, note: str) -> str:
         """After the anchor: when the association has had no ids for `reacquire_s`, let a fresh
         associator initialise at a bench gap or end as well (the seeds from the predicted pose stay
         possible); returns the frame's note."""
+        if self._reacquire_note:
+            note = ((note + "; ") if note else "") + self._reacquire_note
+            self._reacquire_note = ""
         if not self.anchor_confirmed or self.associator.initialised:
+            if self._unseeded_since_s is not None and self.associator.initialised and \
+                    t_s - self._unseeded_since_s > self.reacquire_s:
+                how = "the predicted pose" if self._seeded_t_s == t_s else "a bench gap or end"
+                note = ((note + "; ") if note else "") + (
+                    f"ids again after {t_s - self._unseeded_since_s:.1f} s without (from {how})")
             self._unseeded_since_s = None
             return note
         if self._unseeded_since_s is None:
@@ -466,6 +506,7 @@ class FramePipeline:
                     pose, how = Pose(est.pose.r_world_from_cam, self._ref[1].position_m + d), "dead-reckoned"
             n = seed_association_from_pose(self.associator, a, pose)
             if n:
+                self._seeded_t_s = frame.t_s
                 self.n_reanchors += 1
                 note = (note + "; " if note else "") + f"association re-anchored from the {how} pose ({n} modules)"
         note = self._reacquire_at_anchors(frame.t_s, note)
@@ -570,6 +611,27 @@ def seed_association_from_pose(associator: Associator, association, pose: Pose, 
     return len(assign)
 
 
+def _projected_row(associator: Associator, pose: Pose):
+    """(cells (line, column, module index), their image centres (N, 2), in front of the camera
+    (N,), projected column spacing [px]) of the associator's row seen from `pose`; None when fewer
+    than two neighbouring columns are in front of it."""
+    from inspector.camera import project_points
+
+    ch = associator.chain
+    cells = [(l, k, ch.module_index(l, k)) for l in range(ch.n_lines) for k in range(len(ch))
+             if ch.module_index(l, k) >= 0]
+    if not cells:
+        return None
+    uv, depth = project_points(associator.cam, pose, associator.plant.centers_m[[c[2] for c in cells]])
+    ok = depth > 0
+    # projected column spacing [px] (median over neighbouring columns in view)
+    steps = [float(np.linalg.norm(uv[i] - uv[i + 1])) for i in range(len(cells) - 1)
+             if ok[i] and ok[i + 1] and cells[i][0] == cells[i + 1][0] and cells[i + 1][1] == cells[i][1] + 1]
+    if ok.sum() < 2 or not steps:
+        return None
+    return cells, uv, ok, float(np.median(steps))
+
+
 def pose_assignment(associator: Associator, association, pose: Pose, max_frac: float = 0.3,
                     min_modules: int = 4) -> dict[int, tuple[int, int]]:
     """Track id -> (row line, chain column) of this frame's detections from the model projected
@@ -588,23 +650,10 @@ def pose_assignment(associator: Associator, association, pose: Pose, max_frac: f
     max_frac : acceptance radius as a fraction of the projected column spacing [-]
     min_modules : fewest matched detections [-]
     """
-    from inspector.camera import project_points
-
-    ch = associator.chain
-    cells = [(l, k, ch.module_index(l, k)) for l in range(ch.n_lines) for k in range(len(ch))
-             if ch.module_index(l, k) >= 0]
-    if not cells:
+    proj = _projected_row(associator, pose)
+    if proj is None:
         return {}
-    uv, depth = project_points(associator.cam, pose, associator.plant.centers_m[[c[2] for c in cells]])
-    ok = depth > 0
-    if ok.sum() < 2:
-        return {}
-    # projected column spacing [px] (median over neighbouring columns in view)
-    steps = [float(np.linalg.norm(uv[i] - uv[i + 1])) for i in range(len(cells) - 1)
-             if ok[i] and ok[i + 1] and cells[i][0] == cells[i + 1][0] and cells[i + 1][1] == cells[i][1] + 1]
-    if not steps:
-        return {}
-    spacing = float(np.median(steps))
+    cells, uv, ok, spacing = proj
     dets = [x for x in association.detections if x.track_id >= 0]
     if not dets:
         return {}
@@ -622,6 +671,37 @@ def pose_assignment(associator: Associator, association, pose: Pose, max_frac: f
     if len(used) < min_modules or len(used) < 0.5 * max(int(near.sum()), 1):
         return {}
     return {int(dets[i].track_id): (int(cells[cj][0]), int(cells[cj][1])) for cj, i in used.items()}
+
+
+def pose_column_offset(associator: Associator, association, pose: Pose, min_modules: int = 4) -> float | None:
+    """Median column offset [columns] of the associator's ids of this frame from the model projected
+    with a pose: for each associated detection near the row, its chain column minus that of the
+    nearest projected module of its line. None when fewer than `min_modules` can be compared.
+
+    Unlike `pose_assignment` it needs no unambiguous match: a pose half a column off still tells
+    an id 5 columns off from a right one.
+    """
+    proj = _projected_row(associator, pose)
+    if proj is None:
+        return None
+    cells, uv, ok, spacing = proj
+    line_of = np.array([c[0] for c in cells])
+    k_of_cell = np.array([c[1] for c in cells])
+    diffs = []
+    for x in association.detections:
+        lk = associator.track_k.get(x.track_id) if x.track_id is not None and x.track_id >= 0 else None
+        if lk is None:
+            continue
+        sel = ok & (line_of == lk[0])
+        if not sel.any():
+            continue
+        d = np.linalg.norm(uv[sel] - np.asarray(x.detection.center_px, float), axis=1)
+        j = int(np.argmin(d))
+        if d[j] < 2.0 * spacing:  # a module of the inspected row (neighbouring rows lie further away)
+            diffs.append(lk[1] - int(k_of_cell[sel][j]))
+    if len(diffs) < min_modules:
+        return None
+    return float(np.median(diffs))
 
 
 # --------------------------------------------------------------------------- anchor confirmation
