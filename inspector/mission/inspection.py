@@ -365,12 +365,16 @@ class FramePipeline:
         self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="none"))
         return self.associator.update(frame, t_s, dets, image, pred)
 
-    def _dead_reckoned(self, t_s: float) -> Pose | None:
-        """The last accepted vision pose moved by the telemetry displacement since (None without)."""
+    def _dead_reckoned(self, t_s: float, r_world_from_cam: np.ndarray | None = None) -> Pose | None:
+        """The last accepted vision pose moved by the telemetry displacement since (GNSS velocity:
+        immune to GNSS position jumps), with its attitude or `r_world_from_cam`; None without."""
         if self._ref is None:
             return None
         d = self._moved_since(self._ref[0], t_s)
-        return None if d is None else Pose(self._ref[1].r_world_from_cam, self._ref[1].position_m + d)
+        if d is None:
+            return None
+        r = self._ref[1].r_world_from_cam if r_world_from_cam is None else r_world_from_cam
+        return Pose(r, self._ref[1].position_m + d)
 
     def _reacquire_at_anchors(self, t_s: float, note: str) -> str:
         """After the anchor: when the association has had no ids for `reacquire_s`, let a fresh
@@ -482,10 +486,8 @@ class FramePipeline:
             if self._n_rejected >= self.reanchor_rejected_n and self._ref is not None:
                 # the filter keeps rejecting what the association gives: check its ids against the
                 # dead-reckoned pose and replace them where they disagree
-                d = self._moved_since(self._ref[0], frame.t_s)
-                if d is not None:
-                    pose = Pose(est.pose.r_world_from_cam if est.pose is not None else self._ref[1].r_world_from_cam,
-                                self._ref[1].position_m + d)
+                pose = self._dead_reckoned(frame.t_s, est.pose.r_world_from_cam if est.pose is not None else None)
+                if pose is not None:
                     assign = pose_assignment(self.associator, a, pose)
                     cur = self.associator.track_k
                     common = [t for t in assign if t in cur]
@@ -499,11 +501,8 @@ class FramePipeline:
         elif a is not None and self._anchored and self.anchor_confirmed and est.pose is not None:
             # tracking lost after the anchor: ids from the model projected with the pose dead-reckoned
             # from the last accepted vision pose (GNSS velocity; immune to GNSS position jumps)
-            pose, how = est.pose, "filter"
-            if self._ref is not None:
-                d = self._moved_since(self._ref[0], frame.t_s)
-                if d is not None:
-                    pose, how = Pose(est.pose.r_world_from_cam, self._ref[1].position_m + d), "dead-reckoned"
+            dr = self._dead_reckoned(frame.t_s, est.pose.r_world_from_cam)
+            pose, how = (dr, "dead-reckoned") if dr is not None else (est.pose, "filter")
             n = seed_association_from_pose(self.associator, a, pose)
             if n:
                 self._seeded_t_s = frame.t_s
