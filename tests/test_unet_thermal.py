@@ -115,9 +115,14 @@ def test_replay_picks_the_thermal_unet_for_a_thermal_flight(tmp_path):
 
 
 @pytest.mark.parametrize("bad", ["480", "16x384", "480x384x3", "axb"])
-def test_train_rejects_a_bad_content_size(bad, tmp_path):
-    pytest.importorskip("torch")
+def test_train_rejects_a_bad_content_size(bad, tmp_path, monkeypatch):
+    """Checked before anything is trained or imported, so also without the train extra (torch
+    hidden here as CI has none)."""
     import argparse
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
 
     from inspector.commands import train
     from inspector.errors import InspectorError
@@ -128,3 +133,22 @@ def test_train_rejects_a_bad_content_size(bad, tmp_path):
     args = p.parse_args(["unet", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--content", bad])
     with pytest.raises(InspectorError, match="--content"):
         train.run(args)
+
+
+def test_train_without_the_extra_names_it(tmp_path, monkeypatch):
+    """Valid arguments but no torch: the error says which extra to install (nothing is written)."""
+    import argparse
+    import importlib.util
+
+    from inspector.commands import train
+    from inspector.errors import InspectorError
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
+    p = argparse.ArgumentParser()
+    train.configure(p)
+    (tmp_path / "d").mkdir()
+    args = p.parse_args(["unet", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--content", "480x384"])
+    with pytest.raises(InspectorError, match="`train` extra"):
+        train.run(args)
+    assert not (tmp_path / "o").exists()

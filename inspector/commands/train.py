@@ -49,9 +49,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if importlib.util.find_spec("torch") is None:
-        raise InspectorError("inspector train needs the `train` extra: pip install torch==2.13.0 "
-                             "(CPU wheel; never an unpinned torch)")
     if args.kind == "yolo":
         raise InspectorError(
             "inspector train yolo is not implemented: YOLOv8n-seg training needs Ultralytics "
@@ -66,19 +63,6 @@ def run(args: argparse.Namespace) -> int:
         raise InspectorError("--out-stride 1 is for unet only (the row-area mask needs no full resolution)")
     if args.epochs < 1 or args.batch < 1 or args.threads < 1:
         raise InspectorError(f"--epochs {args.epochs}, --batch {args.batch}, --threads {args.threads} must be >= 1")
-    data = args.data
-    if data is None:
-        if args.synthetic <= 0:
-            raise InspectorError("give --data DIR (or --synthetic N for a cv2-drawn development set)")
-        from inspector.train.synthetic import make_synthetic_set
-
-        data = make_synthetic_set(args.out / f"_synthetic_{args.seed}", args.synthetic, seed=args.seed)
-    if not Path(data).is_dir():
-        raise InspectorError(f"--data {data}: not a folder")
-
-    from inspector.train.card import write_model_card, write_manifest
-    from inspector.train.loop import TrainConfig, train_segmenter
-
     content = None
     if args.content is not None:
         try:
@@ -101,6 +85,23 @@ def run(args: argparse.Namespace) -> int:
         if cw % 16 or ch % 16 or not (16 <= cw <= iw and 16 <= ch <= ih):
             raise InspectorError(f"--crop {args.crop}: W and H must be multiples of 16 within {iw}x{ih}")
         crop = (cw, ch)
+    # the arguments first (a bad one is named even without the extra), then the environment
+    if importlib.util.find_spec("torch") is None:
+        raise InspectorError("inspector train needs the `train` extra: pip install torch==2.13.0 "
+                             "(CPU wheel; never an unpinned torch)")
+    data = args.data
+    if data is None:
+        if args.synthetic <= 0:
+            raise InspectorError("give --data DIR (or --synthetic N for a cv2-drawn development set)")
+        from inspector.train.synthetic import make_synthetic_set
+
+        data = make_synthetic_set(args.out / f"_synthetic_{args.seed}", args.synthetic, seed=args.seed)
+    if not Path(data).is_dir():
+        raise InspectorError(f"--data {data}: not a folder")
+
+    from inspector.train.card import write_model_card, write_manifest
+    from inspector.train.loop import TrainConfig, train_segmenter
+
     cfg = TrainConfig(kind=args.kind, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                       threads=args.threads, max_images=args.max_images, crop_wh=crop,
                       out_stride=args.out_stride, erode_frac=args.erode_frac, erode_px=args.erode_px,
