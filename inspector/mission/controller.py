@@ -680,6 +680,12 @@ class MissionController:
                 raise InspectorError(f"{what}: not reached within {timeout_s:.0f} s")
             await asyncio.sleep(0.05)
 
+    def start_association(self, rp: RowPlan, init: str) -> None:
+        """The row's (or segment's) association from its anchor; its ids are provisional until the
+        row check at the anchor ends, when there is one (no gimbal: no check, the ids are final)."""
+        self.pipeline.start_row(rp, init=init)
+        self.pipeline.ids_provisional = self._row_check is not None and not self._fixed_mount
+
     def _vehicle_dist_to(self, p_model: np.ndarray) -> float:
         cam_v = self.cam_vehicle_now()
         if cam_v is None:
@@ -848,8 +854,7 @@ class MissionController:
             return False
         # 2. anchor confirmation: bench end seen where expected for N frames, else search, else abort
         init = "end" if rp.anchor_type == "bench_end" else "any"
-        self.pipeline.start_row(rp, init=init)  # association starts here, with the bench end in view
-        self.pipeline.ids_provisional = self._row_check is not None and not self._fixed_mount
+        self.start_association(rp, init)  # association starts here, with the bench end in view
         self.set_phase(f"anchor row {rp.row}")
         self.monitor.set_vision_required(False)
         conf = AnchorConfirmation(self.p.anchor_frames)

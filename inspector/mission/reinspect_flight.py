@@ -299,8 +299,7 @@ class ReinspectionFlight:
             return False
         # 2. association from the planned anchor, confirmed visually (bounded search along the row)
         ap = segment_association_params(seg)
-        ctl.pipeline.start_row(rp, init=ap.init)
-        ctl.pipeline.ids_provisional = ctl._row_check is not None and not ctl._fixed_mount
+        ctl.start_association(rp, ap.init)
         what = (f"bench gap {seg.anchor_benches[0]}/{seg.anchor_benches[1]}" if seg.anchor_type == "bench_gap"
                 else f"bench end of bench {seg.anchor_benches[0]}")
         ctl.set_phase(f"anchor segment {seg.index + 1}")

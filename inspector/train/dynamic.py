@@ -29,11 +29,9 @@ from typing import Any
 
 import numpy as np
 
-
 # metadata_props of a converted net: its export size, the default input size of a caller that
-# gives none (inspector.vision.unet reads them when the input dims are symbolic)
-EXPORT_WIDTH_KEY = "inspector.export_input_width"
-EXPORT_HEIGHT_KEY = "inspector.export_input_height"
+# gives none (inspector.vision.unet, which reads them, defines the keys)
+from inspector.vision.unet import EXPORT_HEIGHT_KEY, EXPORT_WIDTH_KEY
 
 
 def _set_meta(model: Any, key: str, value: str) -> None:

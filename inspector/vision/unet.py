@@ -120,7 +120,8 @@ def auto_unet_width(short_side_px: float, image_wh: tuple[int, int],
     return max(widths)
 
 
-EXPORT_WIDTH_KEY = "inspector.export_input_width"  # = inspector.train.dynamic's (no onnx import here)
+# metadata_props keys of a size-dynamic net's export size (written by inspector.train.dynamic)
+EXPORT_WIDTH_KEY = "inspector.export_input_width"
 EXPORT_HEIGHT_KEY = "inspector.export_input_height"
 
 
