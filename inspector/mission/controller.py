@@ -750,7 +750,7 @@ class MissionController:
                 seg = (el - self.p.anchor_timeout_s) / self.p.anchor_search_s * (len(search) - 1)
                 k_new = min(int(seg) + 1, len(search) - 1)
                 if k_new != k:  # a new search point: let the association initialise afresh there
-                    self.pipeline.start_row(rp, init=init)
+                    self.start_association(rp, init)  # (still provisional: the row check comes after)
                 k = k_new
                 sh.target_model_m = search[k]
                 if el > self.p.anchor_timeout_s + self.p.anchor_search_s:
