@@ -19,12 +19,14 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/inspector sim missions/ppa1.toml
 
-# Two workers (CI has 2 cores): the real-time flights wait on the simulators most of the time.
-# The PX4 SITL tests share one worker (instance numbers), the embedded mission flights another
-# (xdist groups set in tests/conftest.py); everything else fills in around them.
-TEST_WORKERS ?= 2
+# Three workers on CI's 2 cores: the real-time flights wait on the simulators most of the time
+# (one flight uses 0.4-0.65 of a core; with two workers the whole suite averaged 1.0 core). The
+# PX4 SITL tests share one worker (instance numbers), the embedded mission flights two groups
+# (xdist groups set in tests/conftest.py), so at most three flights run at once; everything else
+# fills in around them. The 25 slowest tests are listed at the end (CI logs show where the time goes).
+TEST_WORKERS ?= 3
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=25
 
 bench: $(STAMP)
 	$(PY) -m bench.run --out bench/results.json

@@ -343,7 +343,9 @@ class MissionSection:
     coverage_threshold: float = opt(0.99, "fraction of the inspected modules that need a valid patch "
                                           "for the mission to succeed", min=0.0, max=1.0)
     camera: Literal["rgb", "thermal", "both"] = opt("rgb", "which camera the inspection uses "
-                                                           "(both: localize on RGB, patches from thermal)")
+                                                           "(both: localize on RGB, patches from thermal; "
+                                                           "thermal: detect, localize and patch on the "
+                                                           "thermal frames alone)")
 
     def problems(self) -> Iterator[tuple[str, str]]:
         if len(set(self.rows)) != len(self.rows):

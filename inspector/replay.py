@@ -363,13 +363,10 @@ def thermal_unet_sizes(options: ReplayOptions, det_section, weights_dir: Path | 
     """UNetDetector sizes of the thermal U-Net: its manifest content aspect (5:4, the 640x512
     camera) at --unet-width / detector.unet_input_width; "auto" (calibrated on RGB module sizes)
     keeps the manifest's own width."""
-    from inspector.vision.unet import unet_sizes
-    from inspector.weights import load_manifest
+    from inspector.vision.unet import manifest_unet_sizes
 
-    e = load_manifest(weights_dir).entry(unet_model_for("thermal"))
     want = options.unet_width if options.unet_width is not None else det_section.unet_input_width
-    width = e.content_width if want == "auto" else int(want)
-    return unet_sizes(width, aspect=(e.content_width, e.content_height))
+    return manifest_unet_sizes(want, unet_model_for("thermal"), weights_dir)
 
 
 def build_detector(options: ReplayOptions, flight_dir: Path, cam: CameraModel, det_section,

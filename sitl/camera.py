@@ -265,14 +265,25 @@ class SimCamera(ThreadedSource):
     thermal_renderer : `sitl.render_thermal.ThermalRenderer` of the same world (None: RGB only)
     rig : `inspector.thermal.ThermalRig` mounting of the thermal camera (required with thermal_renderer)
     thermal_every : render the thermal frame on every n-th RGB frame [-]
+    primary : "rgb" (the frames are RGB, the thermal frame rides along) or "thermal"
+        (``mission.camera = "thermal"``: no RGB rendering; each frame's image is the 8-bit view of
+        the thermal frame the detectors see, `thermal_view` with automatic gain (AGC) and
+        `palette`, its truth that of the thermal camera, and `thermal_dn` the radiometric frame)
+    palette : 8-bit view palette of a thermal primary ("white_hot" or "ironbow")
     """
 
     def __init__(self, world: World, cam: CameraModel, states, params: SimCameraParams = SimCameraParams(),
                  seed: int = 0, with_truth: bool = True, thermal_renderer=None, rig=None,
-                 thermal_every: int = 1) -> None:
+                 thermal_every: int = 1, primary: str = "rgb", palette: str = "white_hot") -> None:
         super().__init__("camera-sim")
+        if primary not in ("rgb", "thermal"):
+            raise CameraError(f"sim camera: primary = {primary!r} must be 'rgb' or 'thermal'")
+        if primary == "thermal" and thermal_renderer is None:
+            raise CameraError("sim camera: primary = 'thermal' needs a thermal renderer")
+        self.primary, self.palette = primary, palette
         self.world, self.cam, self.states, self.params = world, cam, states, params
-        self.renderer = Renderer(world, cam, seed=seed)
+        # a thermal primary never renders RGB (the RGB renderer's buffers are not even built)
+        self.renderer = Renderer(world, cam, seed=seed) if primary == "rgb" else None
         self.with_truth = with_truth
         self._rng = np.random.default_rng([seed, 0xCA3E])
         self._next_t = time.monotonic()
@@ -322,6 +333,8 @@ class SimCamera(ThreadedSource):
                 img = np.full((self.cam.height, self.cam.width, 3), 40, np.uint8)
                 return img, None, st.t_monotonic_s
             pose = self._true_pose(st)
+            if self.primary == "thermal":
+                return self._capture_thermal(st, pose)
             gain = 2.0 ** p.exposure_ev * (1.0 + p.auto_exposure_wobble * math.sin(0.3 * st.t_monotonic_s))
             blur = motion_blur_px(self.cam, pose, st.vel_enu_m_s, self._depth_m(pose), p.exposure_s) \
                 if p.motion_blur else (0.0, 0.0)
@@ -351,6 +364,29 @@ class SimCamera(ThreadedSource):
                 return img, truth, st.t_monotonic_s, thermal, t_th
             return img, truth, st.t_monotonic_s
         return None
+
+    def _capture_thermal(self, st: CameraState, pose_rgb: Pose):
+        """One thermal-primary frame: (8-bit view, thermal truth, t, radiometric frame, t) at the
+        thermal camera's trigger and its TRUE pose through the rig."""
+        from inspector.thermal import dn_from_celsius, thermal_view
+
+        t_th = st.t_monotonic_s + self.rig.time_offset_s
+        pose_th = self.rig.thermal_pose(pose_rgb)
+        t0 = time.perf_counter()
+        if self.with_truth:
+            t_c, tr = self.thermal_renderer.render_c_with_truth(pose_th, t_s=t_th, noise=self.params.noise)
+            truth = SimFrameTruth(pose_th, self.world.pose_in_model(pose_th), tr.visible_ids, tr.visible_corners_px,
+                                  tr.gaps, st.t_sim_s)
+        else:
+            t_c, truth = self.thermal_renderer.render_c(pose_th, t_s=t_th, noise=self.params.noise), None
+        img = thermal_view(t_c, None, self.palette)
+        dn = dn_from_celsius(t_c)
+        self.thermal_ms.append((time.perf_counter() - t0) * 1e3)
+        self.n_thermal += 1
+        self.n_rendered += 1
+        if self.params.latency_s > 0:
+            time.sleep(self.params.latency_s)
+        return img, truth, t_th, dn, t_th
 
     def stop(self) -> None:
         super().stop()

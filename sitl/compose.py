@@ -141,14 +141,19 @@ class SimSession:
     log_path : simulator stdout/stderr go here
     rtl_alt_m : the vehicle's RTL return height above home [m]
     camera_rate_hz : render rate (default: the processing rate, frames beyond it are never used)
-    thermal_rows : rows carrying seeded thermal defects; given (``mission.camera = "both"``), the
-        camera also renders the radiometric thermal frame of every RGB frame (`tworld`, `rig`,
-        `thermal_cam`); None: RGB only
+    thermal_rows : rows carrying seeded thermal defects; given (``mission.camera = "both"`` or
+        ``"thermal"``), the camera also renders the radiometric thermal frame of every RGB frame
+        (`tworld`, `rig`, `thermal_cam`); None: RGB only
+    primary : "rgb", or "thermal" (``mission.camera = "thermal"``: the camera renders only the
+        thermal camera, its 8-bit view is the frame image; `sitl.camera.SimCamera`)
     """
 
     def __init__(self, world: World, cam, home_enu_m: np.ndarray, cfg, log_path: Path, rtl_alt_m: float,
                  camera_rate_hz: float | None = None, sim_faults: tuple[str, ...] = (),
-                 thermal_rows=None) -> None:
+                 thermal_rows=None, primary: str = "rgb") -> None:
+        if primary == "thermal" and thermal_rows is None:
+            raise SimulatorError("a thermal-primary session needs its thermal world (thermal_rows)")
+        self.primary = primary
         self.world, self.cam, self.cfg = world, cam, cfg
         lon, lat, h = world.truth.frame.to_geodetic(np.asarray(home_enu_m, float))
         self.home = (float(lat), float(lon), float(h))
@@ -210,10 +215,12 @@ class SimSession:
             from sitl.render_thermal import ThermalRenderer
 
             thermal = ThermalRenderer(self.tworld, self.thermal_cam, seed=self.cfg.sim.seed)
-        self.camera = SimCamera(self.world, self.cam, self.states,
+        thermal_primary = self.primary == "thermal"
+        self.camera = SimCamera(self.world, self.thermal_cam if thermal_primary else self.cam, self.states,
                                 SimCameraParams(rate_hz=self.camera_rate_hz, exposure_ev=r.exposure_ev,
                                                 motion_blur=r.motion_blur, noise=r.noise_sigma > 0),
-                                seed=self.cfg.sim.seed, thermal_renderer=thermal, rig=self.rig)
+                                seed=self.cfg.sim.seed, thermal_renderer=thermal, rig=self.rig,
+                                primary=self.primary, palette=self.cfg.thermal.palette)
         self.camera.start()
 
     def send_fault(self, line: str, timeout_s: float = 2.0) -> str:
@@ -234,6 +241,12 @@ class SimSession:
         if st is None:
             return None
         p = np.asarray(self.world.truth.frame.to_enu(st.lon_deg, st.lat_deg, st.alt_m), float).reshape(3)
+        if self.primary == "thermal":  # the camera the mission flies is the thermal one, beside the gimbal's
+            from inspector.camera import camera_rotation_from_gimbal
+            from inspector.types import Pose
+
+            r = camera_rotation_from_gimbal(st.gimbal_yaw_deg, st.gimbal_pitch_deg, st.gimbal_roll_deg)
+            p = self.rig.thermal_pose(Pose(r, p)).position_m
         return self.world.offset.apply(p)
 
     def stop(self) -> None:

@@ -132,6 +132,7 @@ class Renderer:
         self._setup_canvas()
         self._setup_chunks()
         self._tex_cache: dict[tuple, list] = {}
+        self._chunk_tex: dict[tuple[int, bool], list] = {}  # (chunk, front) -> its list in _tex_cache
         gz = world.lighting.gain(np.array([0.0, 0.0, 1.0]))
         tile = tx.ground_tile(world.appearance.ground_kind, world.appearance.ground_seed, 1024, gz)
         self._ground_levels = [tile]
@@ -203,8 +204,14 @@ class Renderer:
         self._canvas = np.empty((self._ch, self._cw, 3), np.uint8)
         self._half = np.empty((self._gh, self._gw, 4), np.uint8)  # BGRA, like the ground tiles
         self._cover = np.empty((self._ch, self._cw), np.uint8)
-        self._shade = np.empty((self._gh, self._gw, 4), np.uint8)
-        self._erode_kernel = np.ones((3, 3), np.uint8)
+        self._shade = np.empty((self._gh, self._gw), np.uint8)  # one channel: the same factor for B, G, R
+        self._shade4 = np.empty((self._gh, self._gw, 4), np.uint8)
+        # flat scratch buffers for the bench warps (per texture dtype and channel count: BGRA
+        # uint8 here, float32 for the thermal subclass), their BGR copy and the copy-in mask; each
+        # chunk uses a contiguous (h, w, c) view of the first h * w * c elements (a strided view
+        # of a canvas-sized image measured ~2 ms per frame slower: rows a canvas apart in memory)
+        self._scratch: dict[tuple[str, int], np.ndarray] = {}
+        self._tile_mask = np.empty(self._ch * self._cw, np.uint8)
         # coarse grid whose resize (INTER_LINEAR, pixel-centre aligned) lands on half-canvas pixels
         nu, nv = (self._gw + 3) // 4, (self._gh + 3) // 4
         self._gu = ((np.arange(nu, dtype=np.float32) + 0.5) * (self._gw / nu) - 0.5)[None, :]
@@ -371,15 +378,26 @@ class Renderer:
         for ci in order:
             cv2.fillConvexPoly(cover, np.round(quads_px[ci] * 16).astype(np.int32), 255, lineType=cv2.LINE_8,
                                shift=4)
-        # shrink by a pixel: `_draw_benches` rasterises each quad in its own (canvas-clipped) box,
-        # which can differ from this whole-canvas fill by a pixel along clipped edges
-        cover = cv2.erode(cover, self._erode_kernel)  # (the unshrunk union serves the glare)
         # per band of 2 * band canvas rows and per canvas column: 255 only when no ground pixel
         nb_full = self._ch // (2 * band)
         col_min = np.empty((n_bands, self._cw), np.uint8)
         col_min[:nb_full] = cover[:nb_full * 2 * band].reshape(nb_full, 2 * band, self._cw).min(axis=1)
         if nb_full < n_bands:
             col_min[nb_full:] = cv2.reduce(cover[nb_full * 2 * band:], 0, cv2.REDUCE_MIN)
+        # shrink the union by a pixel (`_draw_benches` rasterises each quad in its own, canvas-
+        # clipped box, which can differ from this whole-canvas fill by a pixel along clipped
+        # edges): a 3x3 erosion followed by the band minimum is the band minimum over one more
+        # canvas row above and below, then over the neighbouring columns; done that way on the
+        # (bands, columns) minima instead of eroding the whole canvas (the same flags; the
+        # unshrunk union serves the glare)
+        r = 2 * band
+        ext = col_min.copy()
+        np.minimum(ext[1:], cover[r - 1::r][:n_bands - 1], out=ext[1:])  # last row of the band above
+        below = cover[r::r]  # first row of the band below
+        np.minimum(ext[:len(below)], below, out=ext[:len(below)])
+        col_min = ext.copy()
+        np.minimum(col_min[:, 1:], ext[:, :-1], out=col_min[:, 1:])
+        np.minimum(col_min[:, :-1], ext[:, 1:], out=col_min[:, :-1])
         ground_col = col_min < 255  # (n_bands, cw)
         # half column h is read by canvas columns 2h - 1 .. 2h + 2
         need = np.zeros((n_bands + 2, gw + 2), bool)  # one empty band above/below, one empty column each side
@@ -443,26 +461,11 @@ class Renderer:
             for x0, x1 in runs:
                 cv2.remap(src, mx[y0:y1, x0:x1], my[y0:y1, x0:x1], cv2.INTER_LINEAR, dst=half[y0:y1, x0:x1],
                           borderMode=cv2.BORDER_REPLICATE)
-        # shadows of the benches on the ground (projected along the sun)
-        s = light.sun
-        if s[2] > 0.02 and self._shadow_factor < 0.999:
-            shade = self._shade
-            shade.fill(255)
-            corners = self._chunk_corners.reshape(-1, 3)
-            shadow = corners - s[None, :] * ((corners[:, 2] - g) / s[2])[:, None]
-            pc = (shadow - c) @ pose.r_world_from_cam
-            z = pc[:, 2].reshape(-1, 4)
-            u = (self._kg[0, 0] * pc[:, 0] / np.maximum(pc[:, 2], 1e-6) + self._kg[0, 2]).reshape(-1, 4)
-            v = (self._kg[1, 1] * pc[:, 1] / np.maximum(pc[:, 2], 1e-6) + self._kg[1, 2]).reshape(-1, 4)
-            val = int(round(255 * self._shadow_factor))
-            ok = ((z > _NEAR_M).all(axis=1) & (u.max(axis=1) >= 0) & (u.min(axis=1) <= self._gw)
-                  & (v.max(axis=1) >= 0) & (v.min(axis=1) <= self._gh))
-            polys = np.round(np.stack([u[ok], v[ok]], axis=2) * 16).astype(np.int32)  # (K, 4, 2)
-            for poly in polys:
-                cv2.fillConvexPoly(shade, poly, (val, val, val, val), cv2.LINE_AA, shift=4)
-            if len(polys):
-                shade = cv2.blur(shade, (3, 3))
-                cv2.multiply(half, shade, dst=half, scale=1.0 / 255.0)
+        # shadows of the benches on the ground (one multiply: per-run multiplies measured slower,
+        # ~6 us of call overhead per run and 50-80 runs)
+        shade4 = self._ground_shade(pose)
+        if shade4 is not None:
+            cv2.multiply(half, shade4, dst=half, scale=1.0 / 255.0)
         # 2x upscale (INTER_LINEAR, pixel-centre aligned) block by block: a block of half-canvas
         # pixels [x0 - 1, x1 + 1) gives exactly the canvas pixels [2 x0, 2 x1) of the full resize
         gw, gh = self._gw, self._gh
@@ -484,45 +487,116 @@ class Renderer:
         if len(poly) >= 3:
             cv2.fillConvexPoly(canvas, np.round(np.array(poly) * 16).astype(np.int32), app.sky_bgr, cv2.LINE_AA, shift=4)
 
+    def _scratch_view(self, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+        """A contiguous array of `shape` (at most canvas-sized) in a reused per-renderer buffer
+        (one per dtype and channel count; the contents are whatever the last user left)."""
+        nc = shape[2] if len(shape) == 3 else 1
+        key = (np.dtype(dtype).str, nc)
+        buf = self._scratch.get(key)
+        if buf is None:
+            buf = self._scratch[key] = np.empty(self._ch * self._cw * nc, dtype)
+        return buf[:math.prod(shape)].reshape(shape)
+
+    def _shadow_quads_px(self, pose: Pose, sun: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The benches' chunk quads projected along the unit sun vector `sun` onto the ground plane,
+        then into the ground canvas: depth, u, v, each (chunks, 4) [m, px, px]; shared by the RGB
+        and thermal ground shading."""
+        corners = self._chunk_corners.reshape(-1, 3)
+        shadow = corners - sun[None, :] * ((corners[:, 2] - self.world.ground_z_m) / sun[2])[:, None]
+        pc = (shadow - pose.position_m) @ pose.r_world_from_cam
+        z = pc[:, 2].reshape(-1, 4)
+        u = (self._kg[0, 0] * pc[:, 0] / np.maximum(pc[:, 2], 1e-6) + self._kg[0, 2]).reshape(-1, 4)
+        v = (self._kg[1, 1] * pc[:, 1] / np.maximum(pc[:, 2], 1e-6) + self._kg[1, 2]).reshape(-1, 4)
+        return z, u, v
+
+    def _ground_shade(self, pose: Pose) -> np.ndarray | None:
+        """(half H, W, 4) uint8 shadow factor x 255 of the ground (the benches' shadows projected
+        along the sun, anti-aliased and box-blurred), or None when nothing is shaded this frame.
+
+        Rasterised and blurred in one channel (B, G and R get the same factor; the 4th channel,
+        dropped later, gets 255), then spread to BGRA for the 4-channel multiply.
+        """
+        light = self.world.lighting
+        s = light.sun
+        if not (s[2] > 0.02 and self._shadow_factor < 0.999):
+            return None
+        z, u, v = self._shadow_quads_px(pose, s)
+        ok = ((z > _NEAR_M).all(axis=1) & (u.max(axis=1) >= 0) & (u.min(axis=1) <= self._gw)
+              & (v.max(axis=1) >= 0) & (v.min(axis=1) <= self._gh))
+        polys = np.round(np.stack([u[ok], v[ok]], axis=2) * 16).astype(np.int32)  # (K, 4, 2)
+        if not len(polys):
+            return None
+        val = int(round(255 * self._shadow_factor))
+        shade = self._shade
+        shade.fill(255)
+        for poly in polys:
+            cv2.fillConvexPoly(shade, poly, val, cv2.LINE_AA, shift=4)
+        return cv2.cvtColor(cv2.blur(shade, (3, 3)), cv2.COLOR_GRAY2BGRA, dst=self._shade4)
+
     def _draw_benches(self, pose: Pose, canvas: np.ndarray, order: list[int], quads_px: np.ndarray) -> None:
+        if not order:
+            return
         r_cw = pose.r_cam_from_world
         c = pose.position_m
         fx = self.cam.fx
-        for ci in order:
-            ch = self._chunks[ci]
-            q = quads_px[ci]
-            x0 = max(int(np.floor(q[:, 0].min())), 0)
-            y0 = max(int(np.floor(q[:, 1].min())), 0)
-            x1 = min(int(np.ceil(q[:, 0].max())) + 1, self._cw)
-            y1 = min(int(np.ceil(q[:, 1].max())) + 1, self._ch)
+        # per-chunk boxes, sides and depths for all visible chunks at once (~12 numpy calls per
+        # frame instead of per chunk); the boxes are the per-chunk ones exactly, sides and depths
+        # up to rounding (it could only matter with the camera in a chunk's plane or a depth
+        # exactly on a mip threshold)
+        idx = np.asarray(order)
+        q_all = quads_px[idx]
+        bx0 = np.maximum(np.floor(q_all[:, :, 0].min(axis=1)), 0).astype(np.int64).tolist()
+        by0 = np.maximum(np.floor(q_all[:, :, 1].min(axis=1)), 0).astype(np.int64).tolist()
+        bx1 = np.minimum(np.ceil(q_all[:, :, 0].max(axis=1)) + 1, self._cw).astype(np.int64).tolist()
+        by1 = np.minimum(np.ceil(q_all[:, :, 1].max(axis=1)) + 1, self._ch).astype(np.int64).tolist()
+        front_all = (np.einsum("kj,kj->k", self._chunk_normals[idx], c - self._chunk_centers[idx]) > 0).tolist()
+        depth_all = ((self._chunk_corners[idx] - c) @ pose.r_world_from_cam[:, 2]).min(axis=1).tolist()
+        mask_buf = self._tile_mask
+        chunk_tex = self._chunk_tex
+        for k, ci in enumerate(order):
+            x0, y0, x1, y1 = bx0[k], by0[k], bx1[k], by1[k]
             if x1 <= x0 or y1 <= y0:
                 continue
-            front = float(ch.normal @ (c - ch.corners_m.mean(axis=0))) > 0
-            depth_min = float(((ch.corners_m - c) @ pose.r_world_from_cam[:, 2]).min())
-            footprint_m = depth_min / fx
+            ch = self._chunks[ci]
+            q = q_all[k]
+            footprint_m = depth_all[k] / fx
             level = 0
             while level + 1 < _N_LEVELS and _BASE_TEXEL_M * 2 ** (level + 1) <= 0.9 * footprint_m:
                 level += 1
-            tex, a_s, b_s, a_t, b_t = self._texture(ch, front, level)
+            front = front_all[k]
+            levels = chunk_tex.get((ci, front))  # the chunk's mip list (no hashing of its texture key)
+            if levels is not None and level < len(levels):
+                tex, a_s, b_s, a_t, b_t = levels[level]
+            else:
+                tex, a_s, b_s, a_t, b_t = self._texture(ch, front, level)
+                chunk_tex[(ci, front)] = self._tex_cache[self._tex_key(ch, front)]
             origin = ch.origin_m + ch.e_s * b_s + ch.e_t * b_t
             m = np.stack([r_cw @ (ch.e_s * a_s), r_cw @ (ch.e_t * a_t), r_cw @ (origin - c)], axis=1)
             h = self._kc @ m
             # warp with a replicated border (OpenCV's fast path; BORDER_TRANSPARENT is several
             # times slower) only in bands clipped to the quad, then copy in under the quad's
             # rasterised outline (the same outline `_bench_mask` fills; rasterised over the whole
-            # box: a polygon clipped to each band would rasterise a few edge pixels differently)
-            tile = np.empty((y1 - y0, x1 - x0) + tex.shape[2:], tex.dtype)
-            for bx0, by0, bx1, by1 in quad_bands(q, x0, y0, x1, y1, _BENCH_BAND_PX, 2.0):
-                hb = h.copy()
-                hb[0] -= bx0 * hb[2]
-                hb[1] -= by0 * hb[2]
-                cv2.warpPerspective(tex, hb, (bx1 - bx0, by1 - by0), dst=tile[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0],
+            # box: a polygon clipped to each band would rasterise a few edge pixels differently).
+            # The tile, its BGR copy and the mask live in per-renderer buffers (no per-chunk
+            # allocation, warm in the cache).
+            bands = quad_bands(q, x0, y0, x1, y1, _BENCH_BAND_PX, 2.0)
+            if not bands:
+                continue
+            ob = np.array(bands, np.int64)
+            hbs = np.repeat(h[None], len(bands), axis=0)  # the homography of each band's own origin
+            hbs[:, 0] -= ob[:, 0, None] * h[2]
+            hbs[:, 1] -= ob[:, 1, None] * h[2]
+            hw = (y1 - y0, x1 - x0)
+            tile = self._scratch_view(tex.dtype, hw + tex.shape[2:])
+            for (ux0, uy0, ux1, uy1), hb in zip(bands, hbs):
+                cv2.warpPerspective(tex, hb, (ux1 - ux0, uy1 - uy0), dst=tile[uy0 - y0:uy1 - y0, ux0 - x0:ux1 - x0],
                                     flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            mask = mask_buf[:hw[0] * hw[1]].reshape(hw)
+            mask.fill(0)
             pts = (np.round(q * 16).astype(np.int32) - (16 * x0, 16 * y0)).astype(np.int32)
             cv2.fillConvexPoly(mask, pts, 255, lineType=cv2.LINE_8, shift=4)
-            if tile.ndim == 3 and tile.shape[2] == 4 and canvas.shape[2] == 3:
-                tile = cv2.cvtColor(tile, cv2.COLOR_BGRA2BGR)
+            if tile.shape[2] == 4 and canvas.shape[2] == 3:
+                tile = cv2.cvtColor(tile, cv2.COLOR_BGRA2BGR, dst=self._scratch_view(tile.dtype, hw + (3,)))
             cv2.copyTo(tile, mask, canvas[y0:y1, x0:x1])
 
     def _draw_glare(self, pose: Pose, canvas: np.ndarray, bench_mask: np.ndarray | None, strength: float,
@@ -747,35 +821,53 @@ def quad_bands(quad_px: np.ndarray, x0: int, y0: int, x1: int, y1: int, band_px:
     -------
     list of (bx0, by0, bx1, by1) boxes (exclusive ends) inside the given box
     """
-    q = [(float(u), float(v)) for u, v in np.asarray(quad_px, float)]
+    # plain Python over ~10 bands x 4 edges (numpy on arrays this small measured 2x slower); per
+    # edge what every band reuses, and edges more than a pixel outside a band's slab skipped
+    # before the division (the kept edges give the same floats as clipping every edge)
+    q = np.asarray(quad_px, float).tolist()
     rows = (x1 - x0) >= (y1 - y0)
     if not rows:  # work in transposed coordinates
         q = [(v, u) for u, v in q]
         x0, y0, x1, y1 = y0, x0, y1, x1
-    edges = [(q[i], q[(i + 1) % 4]) for i in range(4)]  # the 4 edges pa -> pb
+    edges = []  # (ax, ay, bx - ax, by - ay, horizontal, y range) of the 4 edges pa -> pb
+    for i in range(4):
+        (ax, ay), (bx, by) = q[i], q[(i + 1) % 4]
+        dy = by - ay
+        edges.append((ax, ay, bx - ax, dy, abs(dy) < 1e-9, min(ay, by), max(ay, by)))
+    floor, ceil, inf = math.floor, math.ceil, math.inf
     out = []
-    for start in range(y0, y1, band_px):  # plain Python: ~10 bands x 4 edges, faster than numpy
+    for start in range(y0, y1, band_px):
         end = min(start + band_px, y1)
         lo, hi = start - margin_px, end - 1 + margin_px
-        xmin, xmax = math.inf, -math.inf
-        for (ax, ay), (bx, by) in edges:
-            dy = by - ay
-            if abs(dy) < 1e-9:  # horizontal edge: in the slab or not
+        xmin, xmax = inf, -inf
+        for ax, ay, ex, dy, flat, ylo, yhi in edges:
+            if flat:  # horizontal edge: in the slab or not
                 if not (lo <= ay <= hi):
                     continue
                 t0, t1 = 0.0, 1.0
             else:
-                ta, tb = (lo - ay) / dy, (hi - ay) / dy
-                tmin, tmax = min(ta, tb), max(ta, tb)
-                if tmax < 0.0 or tmin > 1.0:
+                if yhi < lo - 1.0 or ylo > hi + 1.0:  # clearly outside the slab: t outside [0, 1]
                     continue
-                t0, t1 = min(max(tmin, 0.0), 1.0), min(max(tmax, 0.0), 1.0)
-            xa, xb = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
-            xmin, xmax = min(xmin, xa, xb), max(xmax, xa, xb)
+                ta, tb = (lo - ay) / dy, (hi - ay) / dy
+                if ta > tb:
+                    ta, tb = tb, ta
+                if tb < 0.0 or ta > 1.0:
+                    continue
+                t0 = 0.0 if ta < 0.0 else (1.0 if ta > 1.0 else ta)
+                t1 = 0.0 if tb < 0.0 else (1.0 if tb > 1.0 else tb)
+            xa, xb = ax + t0 * ex, ax + t1 * ex
+            if xa < xmin:
+                xmin = xa
+            if xb < xmin:
+                xmin = xb
+            if xa > xmax:
+                xmax = xa
+            if xb > xmax:
+                xmax = xb
         if xmax < xmin:
             continue
-        bx0 = max(math.floor(xmin - margin_px), x0)
-        bx1 = min(math.ceil(xmax + margin_px) + 1, x1)
+        bx0 = max(floor(xmin - margin_px), x0)
+        bx1 = min(ceil(xmax + margin_px) + 1, x1)
         if bx1 > bx0:
             out.append((bx0, start, bx1, end) if rows else (start, bx0, end, bx1))
     return out

@@ -41,6 +41,8 @@ from sitl.render import _BASE_TEXEL_M, _NEAR_M, RenderTruth, Renderer, _clip_hal
 from sitl.thermal import (K0, ThermalWorld, cell_quad_fractions, defects_csv, glass_emissivity,
                           thermal_back_texture, thermal_bench_texture)
 
+_THERMAL_TEXTURE_TAG = 0x7E57  # mixed into the texture seeds: thermal textures differ from the RGB ones
+
 
 class ThermalRenderer(Renderer):
     """Renders apparent temperatures of the TRUE plant of a `ThermalWorld`.
@@ -113,7 +115,9 @@ class ThermalRenderer(Renderer):
     def _base_texture(self, chunk, front: bool) -> np.ndarray:
         cond = self.tworld.cond
         if front:
-            seed = hash((self.world.appearance.texture_seed, "thermal", chunk.tex_key[4])) & 0x7FFFFFFF
+            # integers only: a str in the tuple hashes differently in every process (PYTHONHASHSEED), which
+            # made the thermal frames of one seed differ between runs; 0x7E57 tags the thermal textures
+            seed = hash((self.world.appearance.texture_seed, _THERMAL_TEXTURE_TAG, chunk.tex_key[4])) & 0x7FFFFFFF
             return thermal_bench_texture(list(chunk.rects), chunk.length_m, chunk.slope_m, _BASE_TEXEL_M,
                                          chunk.module_type, cond, seed)
         return thermal_back_texture(chunk.length_m, chunk.slope_m, _BASE_TEXEL_M, cond)
@@ -140,12 +144,7 @@ class ThermalRenderer(Renderer):
         sun_frac = np.ones((self._gh, self._gw), np.float32)
         s = light.sun
         if s[2] > 0.02:
-            corners = self._chunk_corners.reshape(-1, 3)
-            shadow = corners - s[None, :] * ((corners[:, 2] - g) / s[2])[:, None]
-            pc = (shadow - c) @ pose.r_world_from_cam
-            z = pc[:, 2].reshape(-1, 4)
-            u = (self._kg[0, 0] * pc[:, 0] / np.maximum(pc[:, 2], 1e-6) + self._kg[0, 2]).reshape(-1, 4)
-            v = (self._kg[1, 1] * pc[:, 1] / np.maximum(pc[:, 2], 1e-6) + self._kg[1, 2]).reshape(-1, 4)
+            z, u, v = self._shadow_quads_px(pose, s)
             drew = False
             for i in np.flatnonzero((z > _NEAR_M).all(axis=1)):
                 q = np.stack([u[i], v[i]], axis=1)

@@ -160,17 +160,30 @@ def wait_until(pred, timeout_s: float, interval_s: float = 0.05) -> bool:
 
 
 # Files whose tests fly a whole mission on the embedded simulator in real time (app + simulator
-# process + renderer): they share one xdist worker so two of them never compete for the 2 cores.
-_MISSION_FLIGHT_FILES = ("test_mission_sim.py", "test_mission_faults.py", "test_mission_thermal.py",
-                        "test_mission_reinspect.py")
+# process + renderer), in two xdist groups of about 4.5 minutes each: with the PX4 SITL group that
+# makes at most three flights at once (one flight uses 0.4-0.65 of a core: it waits on real time).
+_MISSION_FLIGHT_GROUPS = {"test_mission_faults.py": "mission_a", "test_mission_sim.py": "mission_b",
+                          "test_mission_thermal.py": "mission_b", "test_mission_reinspect.py": "mission_b"}
+
+
+# modules with costly module-scoped fixtures (renders, replays, trained-model runs)
+_MODULE_FIXTURE_FILES = ("test_matrix.py", "test_association.py", "test_unet.py", "test_replay.py",
+                         "test_reinspection.py", "test_anchors.py", "test_render.py", "test_dataset.py",
+                         "test_structure.py", "test_yolo.py", "test_world.py", "test_render_ground_skip.py",
+                         "test_thermal_render.py")
 
 
 def pytest_collection_modifyitems(config, items):
-    """xdist groups (`make test` runs `-n 2 --dist loadgroup`): every PX4 SITL test on one worker
-    (instance numbers are picked by probing ports, which two workers could race), every embedded
-    mission flight on one worker; all other tests are spread over both."""
+    """xdist groups (`make test` runs `-n 3 --dist loadgroup`): every PX4 SITL test on one worker
+    (instance numbers are picked by probing ports, which two workers could race), the embedded
+    mission flights in two groups (`_MISSION_FLIGHT_GROUPS`), each module with a costly module
+    fixture on one worker; all other tests are spread over the workers."""
     for item in items:
         if item.get_closest_marker("px4") is not None:
             item.add_marker(pytest.mark.xdist_group("px4"))
-        elif item.path.name in _MISSION_FLIGHT_FILES:
-            item.add_marker(pytest.mark.xdist_group("mission"))
+        elif item.path.name in _MISSION_FLIGHT_GROUPS:
+            item.add_marker(pytest.mark.xdist_group(_MISSION_FLIGHT_GROUPS[item.path.name]))
+        elif item.path.name in _MODULE_FIXTURE_FILES:
+            # one worker per module: split over both, each would build the module fixture (the
+            # matrix's 20 s build ran twice)
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))

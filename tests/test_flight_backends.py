@@ -116,7 +116,12 @@ def test_connect_reaches_health_and_home(flight_backend):
         assert abs(pos.latitude_deg - home.latitude_deg) < 2e-5
         assert await link.tel.flight_mode() == FlightMode.HOLD
         assert not await link.tel.armed()
-        gps = await link.tel.gps_info()
+        # GPS_RAW_INT may follow the health report by a moment (a freshly started PX4 SITL: MAVSDK's
+        # gps_info still had its default 0 satellites in one CI run); wait for it, bounded
+        async def gps_fix():
+            g = await link.tel.gps_info()
+            return g if g.num_satellites > 0 else None
+        gps = await link.wait(gps_fix, 10, "a GPS_RAW_INT with satellites")
         assert gps.num_satellites >= 6
     fly(flight_backend, body)
 
@@ -132,8 +137,10 @@ def test_offboard_start_without_setpoint_fails(flight_backend):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(150)
-def test_arm_takeoff_to_10_m_and_hold(flight_backend):
+@pytest.mark.timeout(220)
+def test_arm_takeoff_to_10_m_hold_then_land_ends_disarmed(flight_backend):
+    """One flight for two behaviours (each PX4 SITL start and take-off costs ~15 s of the suite):
+    take-off to 10 m and HOLD there, then LAND ends on the ground, disarmed."""
     async def body(link: Link):
         await link.ready()
         await link.takeoff(10.0)
@@ -156,7 +163,17 @@ def test_arm_takeoff_to_10_m_and_hold(flight_backend):
         drift_tol = 0.5 if link.b.name == "embedded" else 1.0
         assert math.hypot(p1.north_m - p0.north_m, p1.east_m - p0.east_m) < drift_tol
         assert await link.tel.in_air()
-    fly(flight_backend, body, 140)
+        # then LAND from the hold
+        await link.act.land()
+
+        async def landing():
+            return await link.tel.flight_mode() == FlightMode.LAND
+        await link.wait(landing, 5, "LAND mode")
+        await link.wait_disarmed(60, "auto-disarm after landing")
+        # on the ground PX4 SIH's relative altitude is off by up to ~1 m (measured 0.77 m)
+        assert (await link.tel.position()).relative_altitude_m < 1.5
+        assert not await link.tel.in_air()
+    fly(flight_backend, body, 210)
 
 
 @pytest.mark.slow
@@ -255,24 +272,6 @@ def test_rtl_ends_landed_and_disarmed_at_home(flight_backend):
         assert d_m < 1.5, f"landed {d_m:.2f} m from home"
         assert not await link.tel.in_air()
     fly(flight_backend, body, 140)
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(120)
-def test_land_ends_disarmed(flight_backend):
-    async def body(link: Link):
-        await link.ready()
-        await link.takeoff(4.0)
-        await link.act.land()
-
-        async def landing():
-            return await link.tel.flight_mode() == FlightMode.LAND
-        await link.wait(landing, 5, "LAND mode")
-        await link.wait_disarmed(45, "auto-disarm after landing")
-        # on the ground PX4 SIH's relative altitude is off by up to ~1 m (measured 0.77 m)
-        assert (await link.tel.position()).relative_altitude_m < 1.5
-        assert not await link.tel.in_air()
-    fly(flight_backend, body, 110)
 
 
 @pytest.mark.timeout(90)

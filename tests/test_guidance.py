@@ -112,3 +112,24 @@ def test_row_progress_watch_follows_a_slower_row_and_catches_a_stall():
     with pytest.raises(InspectorError, match="not reached within 1030 s"):
         for k in range(0, 4000):  # 0.6 m every 30 s: progress, but far below 0.3 m/s
             w.update(0.6 * k, 1.0, 30.0 * k)
+
+
+def test_paced_speed_follows_the_long_frame_intervals_not_the_mean_rate():
+    from inspector.mission.guidance import paced_speed_m_s
+
+    # steady 4 fps: 0.33 m per frame allows 1.32 m/s, so the planned 0.8 m/s stands
+    assert paced_speed_m_s(0.8, 0.33, [0.25] * 12) == pytest.approx(0.8)
+    # the loaded CI run: 2.1 fps on average, every third interval 0.7 s. The mean-rate rule
+    # (0.33 m x 2.1 fps = 0.69 m/s) moves 0.49 m in those gaps; the pace must keep them <= 0.33 m
+    intervals = [0.35, 0.35, 0.7] * 5
+    mean_rate_speed = 0.33 * len(intervals) / sum(intervals)
+    v = paced_speed_m_s(0.8, 0.33, intervals)
+    assert v * 0.7 <= 0.33 + 1e-9
+    assert v < mean_rate_speed - 0.15
+    # one stall among steady frames is skipped (the gap handling deals with it)
+    assert paced_speed_m_s(1.0, 0.33, [0.4] * 11 + [2.7]) == pytest.approx(0.33 / 0.4, rel=0.02)
+    # a stopped pipeline leaves a crawl, not a standstill; nothing measured leaves the plan
+    assert paced_speed_m_s(0.8, 0.33, [5.0, 6.0, 7.0]) == pytest.approx(0.33 / 2.0)
+    assert paced_speed_m_s(0.8, 0.33, [0.5]) == 0.8
+    with pytest.raises(ValueError, match="max_move_per_frame_m"):
+        paced_speed_m_s(0.8, 0.0, [0.3, 0.3])

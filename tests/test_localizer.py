@@ -128,3 +128,21 @@ def test_telemetry_row_parsing_and_params_validation():
         LocalizerParams(filter="ukf")
     with pytest.raises(ValueError):
         Correspondences(("a",), np.zeros((2, 2)), np.zeros((2, 3)))
+
+
+@pytest.mark.parametrize("filt", ["paper", "ekf"])
+def test_reseed_restarts_the_filter_at_the_given_pose(filt):
+    """After shifted ids pulled the filter a column off, `reseed` puts it at the dead-reckoned
+    pose with visual lock; the next PnP poses near it are accepted."""
+    loc = Localizer(generate_layout(LayoutSpec(benches_cols=((6,),)), "p", ORIGIN), h20t_wide_1080p(),
+                    LocalizerParams(filter=filt))
+    r = so3_exp(np.array([2.0, 0.0, 0.0]))
+    loc.filter.update_pnp(10.0, Pose(r, np.array([3.0, 0.0, 12.0])), 1.0, None)
+    target = Pose(r, np.array([2.0, 0.1, 12.0]))
+    loc.reseed(10.5, target)
+    st = loc.filter.state
+    assert st.initialised and st.visual_lock
+    np.testing.assert_allclose(st.position_m, target.position_m, atol=1e-9)
+    assert np.allclose(st.r_world_from_cam, r)
+    dec = loc.filter.update_pnp(10.8, Pose(r, np.array([2.05, 0.1, 12.0])), 1.0, None)
+    assert dec.accepted

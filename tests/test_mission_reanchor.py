@@ -1,6 +1,8 @@
 """Re-anchoring the association mid-row from a predicted pose (after a camera stall or a long
 vision loss the LK tracks cannot bridge): synthetic flights with neighbouring rows in view."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -159,12 +161,18 @@ class _GivenDetections:
 
 def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_at: int = 3,
                            inits_after_gap: list | None = None, n: int = 24, vel_bias_m_s: float = 0.0,
-                           reacquire_s: float = 2.0, score_from: int = 14, out: dict | None = None):
+                           reacquire_s: float = 2.0, score_from: int = 14, out: dict | None = None,
+                           vel_scale: float = 1.0, positions: bool = False, pos_drift_m_s: float = 0.0,
+                           shift_at: int | None = None, id_jump_cols: float | None = None):
     """FramePipeline along row 1 from before its start at 0.28 m per frame and 3 fps, frames in `skip`
     not delivered (a stall); returns (correct, wrong) ids over the frames after the gap (from frame
     `score_from` on). `vel_bias_m_s` is added to the telemetry velocity along the row during the
     stall (the dead-reckoned pose is then that much x the stall off); `out` gets the pipeline's
-    counters."""
+    counters. `vel_scale` multiplies every reported velocity (a simulator starved of CPU); with
+    `positions` the telemetry carries the positions as well, wandering off the true ones along the
+    row at `pos_drift_m_s` (a GNSS error that drifts). `shift_at`: before that frame every tracked
+    id is moved one column on (what the LK tracks did in a gust); `id_jump_cols` overrides the
+    pipeline's id-jump bound."""
     from inspector.estimation.localizer import LocalizerParams, TelemetrySample
     from inspector.mission.inspection import FramePipeline, TelemetryHistory
     from inspector.mission.planner import RowPlan
@@ -177,13 +185,19 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
     stall_s = (100.0 + (skip.start - 1) * dt_s, 100.0 + skip.stop * dt_s) if len(skip) else (0.0, 0.0)
     for i in range(int(n * dt_s * 50) + 10):  # true velocity at 50 Hz (NED) for the dead reckoning
         t = 100.0 + 0.02 * i
-        v = v_enu + (axis * vel_bias_m_s if stall_s[0] < t < stall_s[1] else 0.0)
-        hist.add(TelemetrySample(t, vn_m_s=float(v[1]), ve_m_s=float(v[0]), vd_m_s=float(-v[2])))
+        v = (v_enu + (axis * vel_bias_m_s if stall_s[0] < t < stall_s[1] else 0.0)) * vel_scale
+        lon = lat = h = float("nan")
+        if positions:
+            lon, lat, h = plant.frame.to_geodetic(poses[0].position_m + (v_enu + axis * pos_drift_m_s) * (t - 100.0))
+        hist.add(TelemetrySample(t, float(lat), float(lon), float(h), vn_m_s=float(v[1]), ve_m_s=float(v[0]),
+                                 vd_m_s=float(-v[2])))
     det = _GivenDetections()
     pipe = FramePipeline(plant, cam, det, LocalizerParams())
     pipe.tel_history = hist
     pipe.reanchor_gap_factor = gap_factor
     pipe.reacquire_s = reacquire_s
+    if id_jump_cols is not None:
+        pipe.id_jump_cols = id_jump_cols
     rp = RowPlan.__new__(RowPlan)
     object.__setattr__(rp, "row", 1)
     object.__setattr__(rp, "direction", 1)
@@ -201,7 +215,12 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
         img = scenes.render(plant, cam, pose, seed=k)
         det.next = Detections(tuple(scenes.detections_from_truth(tf, rng, noise_px=1.0, drop_p=0.03, n_false=1,
                                                                  cam=cam)), {}, "given")
-        res = pipe.process(Frame(k, 100.0 + k * dt_s, img), hist.at(100.0 + k * dt_s), save_patches=False)
+        # the frame's own sample without the position: the filter runs on vision alone as in the
+        # velocity-only cases (the history keeps the positions for the dead reckoning)
+        tel = dataclasses.replace(hist.at(100.0 + k * dt_s), lat_deg=np.nan, lon_deg=np.nan, alt_m=np.nan)
+        if k == shift_at:
+            pipe.associator.shift_ids(1)
+        res = pipe.process(Frame(k, 100.0 + k * dt_s, img), tel, save_patches=False)
         notes.append(res.note)
         if k == confirm_at:
             pipe.confirm_anchor()  # what the controller does once the bench end was seen in 3 frames
@@ -212,7 +231,7 @@ def _fly_pipeline_with_gap(plant, cam, skip: range, gap_factor: float, confirm_a
         if k == skip.stop and inits_after_gap is not None:
             inits_after_gap.append(pipe.associator.p.init)
     if out is not None:
-        out.update(n_reanchors=pipe.n_reanchors, n_reacquires=pipe.n_reacquires,
+        out.update(n_id_jumps=pipe.n_id_jumps, n_reanchors=pipe.n_reanchors, n_reacquires=pipe.n_reacquires,
                    n_rejected=pipe.n_reacquire_rejected, notes=[n for n in notes if n])
     return ok, bad, pipe.n_reanchors
 
@@ -231,6 +250,77 @@ def test_pipeline_reanchors_after_a_gap_of_three_frame_intervals(world):
     assert n_re_absolute_bound == 0  # the old rule: 1.0 s is not above 1 s
     ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, range(0), gap_factor=1.8)
     assert n_re == 0 and bad == 0 and ok >= 100, (ok, bad, n_re)
+
+
+def test_gap_dead_reckoning_follows_the_positions_when_the_velocity_overstates_the_motion(world):
+    """PX4 SITL starved of CPU reported velocities 25-75 % above what its positions (and the camera)
+    moved: after a 1 s gap the velocity-only dead reckoning seeds the ids most of a column ahead.
+    With the positions in the telemetry the gap is bridged with them and the ids stay right."""
+    plant, cam = world
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8, vel_scale=1.9,
+                                           positions=True)
+    assert n_re == 1
+    assert ok >= 100 and bad == 0, (ok, bad)
+    ok_v, bad_v, n_re_v = _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8, vel_scale=1.9)
+    assert n_re_v == 0 or bad_v > ok_v, (ok_v, bad_v, n_re_v)  # velocity only: refused or wrong
+
+
+def test_gap_dead_reckoning_keeps_the_velocity_when_the_gnss_wanders(world):
+    """Exact velocities, positions drifting along the row at 0.5 m/s (a GNSS error absorbing a jump):
+    the vision poses before the gap show the velocity to be the better one, and the ids after the
+    gap are right."""
+    plant, cam = world
+    ok, bad, n_re = _fly_pipeline_with_gap(plant, cam, range(12, 14), gap_factor=1.8, positions=True,
+                                           pos_drift_m_s=0.5)
+    assert n_re == 1
+    assert ok >= 100 and bad == 0, (ok, bad)
+
+
+def test_dead_reckoning_source_follows_the_vision_motion():
+    from inspector.mission.inspection import dead_reckoning_source
+
+    rng = np.random.default_rng(4)
+    vision = np.array([[1.6, 0.05, 0.0]] * 6) + rng.normal(0.0, 0.08, (6, 3))  # 2 s at 0.8 m/s, PnP noise
+    truth = np.array([[1.6, 0.05, 0.0]] * 6)
+    assert dead_reckoning_source(vision, truth * 1.5, truth + rng.normal(0, 0.01, (6, 3))) == "gnss"
+    assert dead_reckoning_source(vision, truth, truth + [0.6, 0.2, 0.0]) == "velocity"  # GNSS wanders
+    assert dead_reckoning_source(vision, truth, truth) == "velocity"  # both good: the velocity
+    assert dead_reckoning_source(vision[:2], truth[:2] * 1.5, truth[:2]) == "velocity"  # too few pairs
+    with pytest.raises(ValueError, match="pairs differ"):
+        dead_reckoning_source(vision, truth[:3], truth)
+
+
+def test_dead_reckoning_displacement_takes_positions_unless_they_jump():
+    from inspector.mission.inspection import dead_reckoning_displacement
+
+    d_pos = np.array([0.6, 0.05, 0.0])
+    d, src = dead_reckoning_displacement(d_pos, 1.7 * d_pos)  # velocity scale error: positions
+    assert src == "gnss" and np.allclose(d, d_pos)
+    d, src = dead_reckoning_displacement(d_pos + [3.0, 1.0, 0.0], d_pos)  # a GNSS jump in the gap
+    assert src == "velocity" and np.allclose(d, d_pos)
+    d, src = dead_reckoning_displacement(None, d_pos)
+    assert src == "velocity" and np.allclose(d, d_pos)
+    d, src = dead_reckoning_displacement(np.full(3, np.nan), d_pos)
+    assert src == "velocity"
+
+
+def test_gnss_displacement_interpolates_and_continues_past_the_newest_sample():
+    from inspector.estimation.localizer import TelemetrySample
+    from inspector.geo import LocalFrame
+    from inspector.mission.inspection import TelemetryHistory
+
+    frame = LocalFrame(16.6068, 49.1951, 250.0)
+    h = TelemetryHistory()
+    v = np.array([0.5, -0.3, 0.0])  # ENU [m/s]
+    for i in range(101):  # 2 s at 50 Hz
+        t = 10.0 + 0.02 * i
+        lon, lat, alt = frame.to_geodetic(v * (t - 10.0))
+        h.add(TelemetrySample(t, float(lat), float(lon), float(alt), float(v[1]), float(v[0]), 0.0))
+    d = h.gnss_displacement_enu_m(10.31, 11.77, frame.to_enu)
+    np.testing.assert_allclose(d, v * 1.46, atol=0.005)
+    d = h.gnss_displacement_enu_m(11.5, 12.5, frame.to_enu)  # 0.5 s past the newest sample
+    np.testing.assert_allclose(d, v * 1.0, atol=0.005)
+    assert h.gnss_displacement_enu_m(5.0, 11.0, frame.to_enu) is None
 
 
 def test_pipeline_gap_before_the_anchor_is_confirmed_restarts_from_the_bench_end(world):
@@ -319,3 +409,64 @@ def test_offset_gate_allows_for_a_gnss_jump_but_is_not_broken_by_a_spurious_one(
     # consistent 2.2 m offset
     assert offset_plausible([-0.8, 1.9, -0.9], [-4.0, 2.5, 0.0], bound)
     assert not offset_plausible([7.0, 0.0, 0.0], [3.0, 0.0, 0.0], bound)  # neither within the bound
+
+
+def test_dead_reckoned_attitude_follows_the_gimbal_from_the_vision_attitude(world):
+    """The seed's attitude: the vision attitude of the reference frame turned by the telemetry camera
+    rotation since (a gimbal pitch sweep of 26 deg and a 5 deg yaw), keeping its mounting offset from the
+    telemetry attitude; without a camera attitude in the telemetry, the reference attitude itself."""
+    from inspector.camera import camera_rotation_from_gimbal
+    from inspector.estimation.localizer import LocalizerParams, TelemetrySample
+    from inspector.mission.inspection import FramePipeline, TelemetryHistory
+    from inspector.mission.planner import RowPlan
+
+    plant, cam = world
+    pipe = FramePipeline(plant, cam, _GivenDetections(), LocalizerParams())
+    rp = RowPlan.__new__(RowPlan)
+    object.__setattr__(rp, "row", 1)
+    object.__setattr__(rp, "direction", 1)
+    pipe.start_row(rp)
+    hist = TelemetryHistory()
+    for i in range(101):  # 2 s: pitch -57 -> -31 deg, yaw 90 -> 95 deg
+        f = i / 100.0
+        hist.add(TelemetrySample(10.0 + 0.02 * i, gimbal_yaw_deg=90.0 + 5.0 * f, gimbal_pitch_deg=-57.0 + 26.0 * f,
+                                 gimbal_roll_deg=0.0))
+    pipe.tel_history = hist
+    c, s_ = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
+    mount = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])  # 1.5 deg about the optical axis
+    r0 = camera_rotation_from_gimbal(90.0, -57.0, 0.0) @ mount
+    r1 = pipe.rotated_since(10.0, 12.0, r0)
+    np.testing.assert_allclose(r1, camera_rotation_from_gimbal(95.0, -31.0, 0.0) @ mount, atol=1e-9)
+    pipe.tel_history = TelemetryHistory()
+    pipe.tel_history.add(TelemetrySample(10.0))
+    pipe.tel_history.add(TelemetrySample(12.0))
+    np.testing.assert_allclose(pipe.rotated_since(10.0, 12.0, r0), r0)
+
+
+def test_ids_carried_one_column_on_are_caught_against_the_dead_reckoning(world):
+    """Every tracked id moved one column on mid-row (an 8 m/s gust under CPU load did this for three
+    frames in a fault flight, every PnP pose accepted, the filtered pose 3 m along the row): the
+    accepted PnP pose is a column from the dead-reckoned one, the ids are replaced and the filter
+    restarted; without the check the ids stay a column off."""
+    plant, cam = world
+    out: dict = {}
+    ok, bad, _ = _fly_pipeline_with_gap(plant, cam, range(0), gap_factor=1.8, shift_at=12, score_from=12, out=out)
+    assert out["n_id_jumps"] == 1, out["notes"]
+    assert any("ids replaced" in n for n in out["notes"]), out["notes"]
+    assert ok >= 100 and bad == 0, (ok, bad)  # from the frame after the shift
+    out_off: dict = {}
+    ok_off, bad_off, _ = _fly_pipeline_with_gap(plant, cam, range(0), gap_factor=1.8, shift_at=12, score_from=12,
+                                                id_jump_cols=float("inf"), out=out_off)
+    assert out_off["n_id_jumps"] == 0
+    assert bad_off > 3 * bad + 20, (ok_off, bad_off, bad)
+
+
+def test_regular_frames_and_gaps_raise_no_id_jump(world):
+    """The check stays quiet on a clean row, over a re-anchored gap and with the velocity 1.9x the
+    motion when the positions carry the dead reckoning."""
+    plant, cam = world
+    for kw in ({}, {"skip": range(12, 14)}, {"skip": range(12, 14), "vel_scale": 1.9, "positions": True}):
+        out: dict = {}
+        ok, bad, _ = _fly_pipeline_with_gap(plant, cam, kw.pop("skip", range(0)), gap_factor=1.8, out=out, **kw)
+        assert out["n_id_jumps"] == 0, (kw, out["notes"])
+        assert bad == 0 and ok >= 100, (kw, ok, bad)

@@ -13,7 +13,8 @@ import pytest
 
 from inspector.estimation.localizer import PoseEstimate
 from inspector.mission.inspection import FrameResult
-from inspector.mission.reinspect_flight import SegmentAnchorConfirmation, flown_distance_m
+from inspector.mission.reinspect_flight import (SegmentAnchorConfirmation, flight_phase, flown_by_phase_m,
+                                                flown_distance_m)
 from inspector.plant import LayoutSpec, generate_layout, save_plant
 from tests.mission_helpers import run_sim, short_mission
 
@@ -56,6 +57,28 @@ def test_flown_distance_integrates_the_telemetry_velocity(tmp_path):
             ve, vd = (2.0, 0.0) if t < 10.0 else (0.0, -1.0)
             w.writerow([f"{t:.2f}", 50.0, 14.0, 300.0, 0.0, ve, vd])
     assert flown_distance_m(tmp_path) == pytest.approx(25.0, abs=0.1)
+
+
+def test_flown_distance_by_phase_follows_the_controller_states(tmp_path):
+    # 1 m/s throughout; states: preflight 0-2 s, takeoff 2-5, transit 5-9, anchor 9-10, row check 10-11,
+    # pass/dive/close-up 11-20, transit to segment 2 20-22, close-up 22-25, transit home 25-28, landing 28-30
+    with open(tmp_path / "telemetry.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "lat_deg", "lon_deg", "alt_m", "vn_m_s", "ve_m_s", "vd_m_s"])
+        for t in np.arange(0.0, 30.0 + 1e-9, 0.01):
+            w.writerow([f"{t:.2f}", 50.0, 14.0, 300.0, 0.6, 0.8, 0.0])
+    states = [(0.0, "preflight"), (2.0, "takeoff"), (5.0, "transit to segment 1 (row 1)"), (9.0, "anchor segment 1"),
+              (10.0, "anchor segment 1 row check"), (11.0, "inspect"), (14.0, "row 1 dive"),
+              (16.0, "row 1 close-up 1-6-0-5"), (20.0, "transit to segment 2 (row 1)"), (22.0, "row 1 close-up 1-3-0-3"),
+              (25.0, "transit home"), (28.0, "landing")]
+    (tmp_path / "events.log").write_text("".join(f"00:00:00.000 t={t:9.3f} state -> {st}\n" for t, st in states)
+                                         + "00:00:00.000 t=   12.000 frame 3: a note, not a state\n")
+    by = flown_by_phase_m(tmp_path)
+    assert by == pytest.approx({"takeoff": 3.0, "transit": 6.0, "anchor": 2.0, "closed_loop": 12.0, "return": 5.0},
+                               abs=0.02)
+    assert sum(by.values()) == pytest.approx(flown_distance_m(tmp_path) - 2.0, abs=0.05)  # preflight not counted
+    assert flight_phase("return") == flight_phase("landing") == "return" and flight_phase("preflight") is None
+    assert flight_phase("transit to row 1") == "transit" and flight_phase("row 1 done") == "closed_loop"
 
 
 def _mission(folder: Path) -> tuple[Path, Path]:
@@ -111,6 +134,21 @@ def test_reinspection_flight_closeups_verified(tmp_path):
 
     rplan = read_reinspection(out / "plan.geojson")
     assert rplan.targets == TARGETS and rplan.segments[0].anchor_benches == (0, 1)
+    # the return: the plan's rule flown in offboard (level at the last close-up's height, which clears the
+    # plant, to above home), then landed; no RTL climb to the pass height + 3 m first
+    assert "planned return: level at z =" in ev and "above home: landing" in ev and "returning to launch" not in ev
+    from inspector.mission.planner import clear_height_m
+    from inspector.plant import load_plant
+
+    ret = rplan.plan.transit[-1]
+    ret_z = max(rplan.plan.rows[-1].end_m[2],
+                clear_height_m(load_plant(out / "plant.geojson"), rplan.plan.params.return_clearance_m))
+    assert ret.kind == "return" and ret.points_m[-2][2] == pytest.approx(ret_z)
+    rtl_extra = 2.0 * (max(r.anchor_view_m[2] for r in rplan.plan.rows) + 3.0 - ret_z)
+    assert rtl_extra > 10.0  # what the RTL climb would add up and down
+    flown_ret = s["flown_by_phase_m"]["return"]
+    assert 0.8 * ret.distance_m < flown_ret < ret.distance_m + 0.5 * rtl_extra, (flown_ret, ret.distance_m)
+    assert sum(s["flown_by_phase_m"].values()) == pytest.approx(s["flown_distance_m"], abs=1.0)
 
 
 def _row_check_scene(n_rows: int, row: int, wrong_by: int, back_m: float = 12.7,
@@ -233,3 +271,40 @@ def test_closeup_detection_skips_fragments_of_the_module():
     # a detection of the right size but more than half a module width away is another module
     assert closeup_detection(Detections((_rect_detection(1026.0 + 120.0, 559.0, 225.0, 435.0),), {}, "unet"),
                              proj) is None
+
+
+def test_closeup_truth_accepts_a_truncated_detection_of_the_module_not_its_neighbour(tmp_path):
+    """Close-up scale: modules 230x470 px side by side. A detection missing the top tenth of the
+    module (centre 20-30 px off: the PPA2 10-module flight, 2026-12-23) is that module; one centred
+    on the neighbour, or on the gap between them, is not."""
+    import json
+
+    from inspector.mission.reinspect_flight import closeup_truth
+
+    def quad(u0, v0, w=230.0, h=470.0):
+        return [[u0, v0], [u0 + w, v0], [u0 + w, v0 + h], [u0, v0 + h]]
+
+    truth = {"1-4-0-19": quad(736, 450), "1-4-0-20": quad(966, 450), "1-4-0-21": quad(1196, 450),
+             "1-4-0-22": quad(1426, 450)}
+    (tmp_path / "flight" / "truth").mkdir(parents=True)
+    with open(tmp_path / "flight" / "truth" / "visible.csv", "w") as fh:
+        fh.write("frame,module_id,u0,v0,u1,v1,u2,v2,u3,v3\n")
+        for f in (1, 2, 3, 4):
+            for mid, q in truth.items():
+                fh.write(f"{f},{mid}," + ",".join(f"{x:g}" for p in q for x in p) + "\n")
+    cases = {1: ("1-4-0-20", quad(966, 510, h=410)),     # truncated at the top: centre 30 px low
+             2: ("1-4-0-21", quad(966, 450)),            # claims 21, shows 20
+             3: ("1-4-0-19", quad(856, 450)),            # across the joint of 19 and 20, nearer 20
+             4: ("1-4-0-22", quad(1428, 452))}           # whole, 3 px off
+    with open(tmp_path / "closeups.csv", "w") as fh:
+        fh.write("module_id,frame,saved\n")
+        for f, (mid, _) in cases.items():
+            fh.write(f"{mid},{f},True\n")
+    with open(tmp_path / "detections.jsonl", "w") as fh:
+        for f, (mid, q) in cases.items():
+            fh.write(json.dumps({"frame": f, "modules": [{"module_id": mid, "corners_px": q}]}) + "\n")
+    assert closeup_truth(tmp_path) == {"1-4-0-20": True, "1-4-0-21": False, "1-4-0-19": False, "1-4-0-22": True}
+    # the outline alone (no centre radius) gives the same verdicts: it is what accepts the
+    # truncated detection (its centre is 30 px off, beyond the pass frames' 20 px)
+    assert closeup_truth(tmp_path, match_px=0.0) == {"1-4-0-20": True, "1-4-0-21": False, "1-4-0-19": False,
+                                                       "1-4-0-22": True}

@@ -35,6 +35,11 @@ def test_short_mission_closed_loop_meets_acceptance(tmp_path):
     # the row check at the anchor kept the (right) row: the normal mission is not shifted
     assert [(c["row"], c["shift"]) for c in s["row_checks"]] == [(1, 0)], s["row_checks"]
     assert s["row_checks"][0]["frames"] >= 2, s["row_checks"]
+    # a completed mission flies the plan's return (level at the row end's height) and lands; RTL is the failsafe
+    events = (out / "events.log").read_text()
+    assert "planned return: level at z =" in events and "above home: landing" in events, events[-2000:]
+    assert "returning to launch" not in events
+    assert s["flown_by_phase_m"]["return"] > 0.0 and s["flown_distance_m"] > 0.0
     assert rc == 0
     cov = json.loads((out / "coverage.geojson").read_text())
     assert len(cov["features"]) == s["modules_total"]

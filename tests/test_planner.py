@@ -23,10 +23,13 @@ from inspector.mission.planner import (
     Planner,
     PlannerParams,
     _order_cost,
+    clear_height_m,
     evaluate_viewpoint,
     order_rows,
     plan_mission,
+    return_points_m,
     row_geometry,
+    straight_transit_clear,
 )
 from inspector.mission.sun import specular_direction, sun_direction_enu, sun_position
 from inspector.plant import LayoutSpec, generate_layout
@@ -325,6 +328,52 @@ def test_multi_row_plan_transit_and_totals():
         assert b.t_start_s >= a.t_start_s + a.duration_s
     assert plan.total_distance_m == pytest.approx(sum(r.length_m for r in plan.rows) + sum(l.distance_m for l in plan.transit))
     assert plan.total_duration_s == pytest.approx(sum(r.duration_s for r in plan.rows) + sum(l.duration_s for l in plan.transit))
+
+
+def test_return_is_level_at_the_end_height_or_climbs_to_clear_the_plant():
+    home = np.array([0.0, -20.0, 0.5])
+    clear_z = 7.0
+    # a row end (pass height) or a last close-up above the clear height: level to above home, then down
+    for end in ([120.0, -8.0, 22.0], [-45.0, 0.0, 7.5]):
+        pts = return_points_m(end, home, clear_z)
+        assert len(pts) == 3 and np.allclose(pts[0], end) and np.allclose(pts[-1], home)
+        assert np.allclose(pts[1], [home[0], home[1], end[2]])
+    # an end below the clear height climbs where it is first, then flies level at the clear height
+    pts = return_points_m([30.0, 2.0, 4.0], home, clear_z)
+    assert [tuple(np.round(q, 6)) for q in pts] == [(30.0, 2.0, 4.0), (30.0, 2.0, 7.0), (0.0, -20.0, 7.0),
+                                                     (0.0, -20.0, 0.5)]
+    # no clear height: the old rule (level at the end's height)
+    assert np.allclose(return_points_m([30.0, 2.0, 4.0], home)[1], [0.0, -20.0, 4.0])
+
+
+def test_straight_transit_only_when_both_ends_clear_the_plant():
+    assert straight_transit_clear([60.0, 0.0, 8.0], [0.5, -5.7, 14.8], 7.0)
+    assert not straight_transit_clear([60.0, 0.0, 6.9], [0.5, -5.7, 14.8], 7.0)  # the low end is too low
+    assert not straight_transit_clear([60.0, 0.0, 14.8], [0.5, -5.7, 6.0], 7.0)
+    # the line between two clear ends stays clear: its lowest point is an end
+    a, b = np.array([60.0, 0.0, 8.0]), np.array([0.5, -5.7, 14.8])
+    assert min((a + t * (b - a))[2] for t in np.linspace(0, 1, 101)) == pytest.approx(8.0)
+
+
+def test_planned_return_clears_the_highest_module():
+    plant = make_plant(rows=2, benches=(10,))
+    top = float(plant.corners_m[..., 2].max())
+    assert clear_height_m(plant, 4.0) == pytest.approx(top + 4.0)
+    plan = plan_mission(plant, PINHOLE, MORNING, PlannerParams())
+    ret = plan.transit[-1]
+    assert ret.kind == "return" and ret.points_m[-1] == plan.home_m
+    z = ret.points_m[-2][2]
+    assert z == pytest.approx(max(plan.rows[-1].end_m[2], top + PlannerParams().return_clearance_m))
+    # a low clearance height keeps the level return at the row end's height
+    low = plan_mission(plant, PINHOLE, MORNING, PlannerParams(return_clearance_m=0.0))
+    assert low.transit[-1].points_m[-2][2] == pytest.approx(low.rows[-1].end_m[2])
+    # a clearance above the pass height: the return climbs at the row end first
+    high = plan_mission(plant, PINHOLE, MORNING, PlannerParams(return_clearance_m=40.0))
+    pts = np.array(high.transit[-1].points_m)
+    assert len(pts) == 4 and np.allclose(pts[1], [*high.rows[-1].end_m[:2], top + 40.0])
+    assert high.transit[-1].distance_m == pytest.approx(plan.transit[-1].distance_m + 2 * (top + 40.0 - z), abs=1e-6)
+    with pytest.raises(PlanningError, match="return_clearance_m"):
+        PlannerParams(return_clearance_m=-1.0)
 
 
 # --------------------------------------------------------------------------- plan.geojson and PNG

@@ -5,7 +5,6 @@ import copy
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -230,17 +229,16 @@ def test_committed_plants_match_the_paper_datasets():
         assert p.info.origin_lat_deg == pytest.approx(50.1, abs=0.1)
 
 
-def test_plant_a_full_size_and_load_time():
-    t0 = time.perf_counter()
+def test_plant_a_full_size():
+    # its load time (< 0.2 s target) is measured by `make bench` (bench/bench_plant.py), not asserted
+    # here: a timed test fails on a loaded machine (1.3 s under load average 6) without a defect
     p = load_plant(MISSIONS / "plant_a_full.geojson")
-    dt_s = time.perf_counter() - t0
     assert len(p) == 4974
     lo, hi = p.bounds_m()
     assert hi[0] - lo[0] == pytest.approx(275, rel=0.05)
     assert hi[1] - lo[1] == pytest.approx(140, rel=0.05)
     assert 2.0 < hi[2] - lo[2] < 6.0  # terrain variation plus the bench height
     assert 290 < p.info.origin_h_m < 320
-    assert dt_s < 1.0  # DESIGN.md "well under a second" (the < 0.2 s target is benchmarked)
 
 
 def test_generator_reproduces_the_committed_files():

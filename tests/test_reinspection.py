@@ -276,6 +276,37 @@ def test_segment_legs_holds_and_association_params(ten):
         assert ap.init == "gap" and ap.direction == s.direction
 
 
+def test_first_dive_leaves_from_the_anchor_where_the_line_clears_the_plant(mission, ten):
+    from inspector.mission.planner import clear_height_m
+    from inspector.mission.reinspection import ReinspectionPlanner
+
+    cfg, rp, _ = mission
+    passing = reinspection_planner_from_mission(cfg, ReinspectionParams(dive_from_anchor=False)).plan(
+        TEN, cfg.mission.time)
+    clear_z = clear_height_m(rp.plant, rp.params.return_clearance_m)
+    saved = 0.0
+    for s, s_pass in zip(ten.segments, passing.segments):
+        a, p_in, cu = (np.asarray(w.position_m) for w in s_pass.waypoints[:3])
+        assert [w.kind for w in s_pass.waypoints[:3]] == ["anchor", "pass", "closeup"]
+        # the same segment without the pass leg to the first target's column
+        assert [w.kind for w in s.waypoints[:2]] == ["anchor", "closeup"]
+        assert np.allclose(s.waypoints[1].position_m, cu) and s.waypoints[1:] == s_pass.waypoints[2:]
+        assert min(a[2], cu[2]) >= clear_z  # the straight line stays above the plant's clear height
+        leg_saved = np.linalg.norm(p_in - a) + np.linalg.norm(cu - p_in) - np.linalg.norm(cu - a)
+        assert s.length_m == pytest.approx(s_pass.length_m - leg_saved, abs=1e-6)
+        assert leg_saved > 2.0  # PPA2: 3.2-4.2 m per segment
+        saved += leg_saved
+    assert ten.plan.total_distance_m == pytest.approx(passing.plan.total_distance_m - saved, abs=1e-6)
+    print(f"\nfirst dive from the anchor: plan {ten.plan.total_distance_m:.1f} m, with the pass leg "
+          f"{passing.plan.total_distance_m:.1f} m")
+    # a first close-up below the clear height keeps the pass leg (the dive descends from the pass line)
+    high = ReinspectionPlanner(rp.plant, rp.camera, replace(rp.params, return_clearance_m=12.0),
+                               ReinspectionParams()).plan(TEN, cfg.mission.time)
+    assert all([w.kind for w in s.waypoints[:3]] == ["anchor", "pass", "closeup"] for s in high.segments)
+    with pytest.raises(PlanningError, match="dive_from_anchor"):
+        ReinspectionParams(dive_from_anchor="yes")
+
+
 def _q(gsd, view=5.0, valid=True, in_image=1.0):
     return PatchQuality(6.0, view, gsd, 50.0, 0.0, in_image, valid, "" if valid else "blurred (focus 1.0)")
 

@@ -91,3 +91,75 @@ def test_bench_warp_bands_cover_the_quad_outline():
             assert x0 <= bx0 < bx1 <= x1 and y0 <= by0 < by1 <= y1
             covered[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0] = 255
         assert not np.any((mask > 0) & (covered == 0)), k
+
+
+def _quad_bands_reference(quad_px, x0, y0, x1, y1, band_px, margin_px):
+    """The straightforward per-band, per-edge clipping `quad_bands` must reproduce box for box."""
+    import math
+
+    q = [(float(u), float(v)) for u, v in np.asarray(quad_px, float)]
+    rows = (x1 - x0) >= (y1 - y0)
+    if not rows:
+        q = [(v, u) for u, v in q]
+        x0, y0, x1, y1 = y0, x0, y1, x1
+    edges = [(q[i], q[(i + 1) % 4]) for i in range(4)]
+    out = []
+    for start in range(y0, y1, band_px):
+        end = min(start + band_px, y1)
+        lo, hi = start - margin_px, end - 1 + margin_px
+        xmin, xmax = math.inf, -math.inf
+        for (ax, ay), (bx, by) in edges:
+            dy = by - ay
+            if abs(dy) < 1e-9:
+                if not (lo <= ay <= hi):
+                    continue
+                t0, t1 = 0.0, 1.0
+            else:
+                ta, tb = (lo - ay) / dy, (hi - ay) / dy
+                tmin, tmax = min(ta, tb), max(ta, tb)
+                if tmax < 0.0 or tmin > 1.0:
+                    continue
+                t0, t1 = min(max(tmin, 0.0), 1.0), min(max(tmax, 0.0), 1.0)
+            xa, xb = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
+            xmin, xmax = min(xmin, xa, xb), max(xmax, xa, xb)
+        if xmax < xmin:
+            continue
+        bx0 = max(math.floor(xmin - margin_px), x0)
+        bx1 = min(math.ceil(xmax + margin_px) + 1, x1)
+        if bx1 > bx0:
+            out.append((bx0, start, bx1, end) if rows else (start, bx0, end, bx1))
+    return out
+
+
+def test_quad_bands_match_the_plain_clipping():
+    """`quad_bands` skips edges outside a band before clipping them; the boxes (and so the
+    frames) must equal those of clipping every edge, also for integer vertices lying exactly on
+    band boundaries, horizontal/vertical edges and thin quads."""
+    from sitl.render import quad_bands
+
+    rng = np.random.default_rng(11)
+    n_boxes = 0
+    for k in range(1500):
+        c = rng.uniform(-80.0, 600.0, 2)
+        if k % 4 == 0:
+            top, bot = rng.uniform(0.5, 250.0, 2)
+            h, dx = rng.uniform(0.5, 250.0), rng.uniform(-60.0, 60.0)
+            q = c + np.array([[-top, 0.0], [top, 0.0], [bot + dx, h], [-bot + dx, h]])
+            if k % 8 == 4:
+                q = c + (q - c)[:, ::-1]
+            if k % 16 == 0:
+                q = np.round(q)
+        else:
+            ang = np.sort(rng.uniform(0.0, 2 * np.pi, 4))
+            ax, ay, rot = rng.uniform(0.5, 400.0, 3)
+            e = np.stack([ax * np.cos(ang), ay * np.sin(ang)], 1)
+            q = c + e @ np.array([[np.cos(rot), np.sin(rot)], [-np.sin(rot), np.cos(rot)]])
+        x0, y0 = max(int(np.floor(q[:, 0].min())), 0), max(int(np.floor(q[:, 1].min())), 0)
+        x1, y1 = min(int(np.ceil(q[:, 0].max())) + 1, 700), min(int(np.ceil(q[:, 1].max())) + 1, 450)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        for band, margin in ((48, 2.0), (16, 0.0), (7, 3.5), (48, 0.5)):
+            ref = _quad_bands_reference(q, x0, y0, x1, y1, band, margin)
+            assert quad_bands(q, x0, y0, x1, y1, band, margin) == ref, (k, band, margin)
+            n_boxes += len(ref)
+    assert n_boxes > 10000  # compared real band lists, not only empty ones

@@ -207,6 +207,32 @@ def test_radiometric_frames_and_determinism(plant):
     assert np.median(clean) > tw.cond.ambient_c + 5.0
 
 
+def test_thermal_frames_are_identical_across_processes(tmp_path):
+    # the same seed renders the same frame in another interpreter with another string-hash seed
+    # (a str mixed into the texture seed's hash() made every process draw other textures)
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import sys, numpy as np\n"
+        "from tests.test_thermal_render import _plant, _pose, CAM\n"
+        "from sitl.render_thermal import ThermalRenderer\n"
+        "from sitl.thermal import ThermalWorld\n"
+        "from sitl.world import Appearance, Lighting, World\n"
+        "plant = _plant()\n"
+        "tw = ThermalWorld.create(World(plant, Appearance(), Lighting.from_sun_angles(200.0, 50.0)), seed=5)\n"
+        "np.save(sys.argv[1], ThermalRenderer(tw, CAM, seed=7).render_radiometric(_pose(plant, 1, 8.0, 12.0), t_s=1.0))\n")
+    repo = Path(__file__).resolve().parents[1]
+    frames = []
+    for hash_seed in ("1", "2"):
+        out = tmp_path / f"dn_{hash_seed}.npy"
+        env = {"PYTHONHASHSEED": hash_seed, "PATH": "/usr/bin:/bin", "PYTHONPATH": str(repo)}
+        subprocess.run([sys.executable, "-c", code, str(out)], cwd=repo, env=env, check=True, timeout=120)
+        frames.append(np.load(out))
+    assert np.array_equal(frames[0], frames[1])
+
+
 def test_defects_csv_round_trip_and_seeding(plant):
     world = World(plant)
     tw = ThermalWorld.create(world, seed=3, defects_per_kind=2, defect_rows=[1])

@@ -10,7 +10,7 @@ coverage.geojson, patches/ and its own flight folder (flight/: processed frames,
 truth) that `inspector replay` / `inspector eval` can score. Exit 0 only when the vehicle
 landed and the coverage reached the mission's threshold.
 
-``mission.camera = "both"``: the session also simulates the H20T thermal camera (a thermal world
+``mission.camera = "both"`` / ``"thermal"``: the session also simulates the H20T thermal camera (a thermal world
 with one seeded defect of every kind in the inspected rows, truth/defects.csv and
 truth/thermal_conditions.json) and the run writes radiometric patches (thermal_patches/,
 thermal_patches.csv; docs/thermal.md).
@@ -44,6 +44,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="with --modules: close-up GSD target (default 5 mm/px)")
     parser.add_argument("--pass-standoff", type=float, default=None, metavar="M",
                         help="with --modules: standoff of the segments' pass, 0 = the mission's (default 15 m)")
+    parser.add_argument("--full-row-run", type=Path, default=None, metavar="RUN",
+                        help="with --modules: a run folder of the full-row mission flown before (its summary.json's "
+                             "flown_distance_m): the report compares the flown distances")
     parser.add_argument("--no-frames", action="store_true", help="do not record the processed frames (flight/frames)")
 
 
@@ -63,7 +66,13 @@ def preflight(args: argparse.Namespace):
     truth = load_plant(cfg.mission.plant)
     world = make_world(truth, cfg)
     model = world.model
-    cam = cfg.camera.camera_model()
+    camera = getattr(cfg.mission, "camera", "rgb")
+    if camera == "thermal":  # the mission sees through the thermal camera only (docs/thermal.md)
+        from inspector.thermal import h20t_thermal_640
+
+        cam = h20t_thermal_640()
+    else:
+        cam = cfg.camera.camera_model()
     planner = planner_from_mission(cfg, model)
     plan = planner.plan(cfg.mission.time)
     if not plan.ok:
@@ -74,7 +83,8 @@ def preflight(args: argparse.Namespace):
     if getattr(args, "modules", None) is not None:
         rplan = reinspection_plan(args, cfg, model)
         plan = rplan.plan
-    detector, method, note = mission_detector(cfg, args.detector, cam, model, plan)
+    detector, method, note = mission_detector(cfg, args.detector, cam, model, plan, camera="thermal" if
+                                              camera == "thermal" else "rgb")
     if note:
         log.warning(note)
     home_model = np.asarray(plan.home_m, float)
@@ -116,14 +126,18 @@ def run(args: argparse.Namespace) -> int:
     from sitl.compose import SimSession
 
     cfg, world, model, cam, plan, method, detector, faults, home_true, note, rplan = preflight(args)
+    # read before the flight: a wrong folder is an error now, not after it
+    full_row_flown = (full_row_flown_distance_m(args.full_row_run)
+                      if rplan is not None and getattr(args, "full_row_run", None) is not None else None)
     run_dir = new_run_dir(cfg.output.runs_dir, cfg.name, args.out)
     (run_dir / "truth").mkdir(exist_ok=True)
     world.save_offset(run_dir / "truth" / "offset.json")
     rtl_alt = float(max(rp.anchor_view_m[2] for rp in plan.rows) - plan.home_m[2]) + 3.0
     sim_faults = []
-    both = getattr(cfg.mission, "camera", "rgb") == "both"
+    camera = getattr(cfg.mission, "camera", "rgb")
     session = SimSession(world, cam, home_true, cfg, run_dir / "sim.log", rtl_alt_m=max(8.0, rtl_alt),
-                         thermal_rows=[rp.row for rp in plan.rows] if both else None)
+                         thermal_rows=[rp.row for rp in plan.rows] if camera in ("both", "thermal") else None,
+                         primary="thermal" if camera == "thermal" else "rgb")
     session.write_thermal_truth(run_dir / "truth")
     log.info("run folder %s; detector %s; %d row(s); faults: %s", run_dir, method, len(plan.rows),
              ", ".join(f.spec for f in faults) or "none")
@@ -155,6 +169,10 @@ def run(args: argparse.Namespace) -> int:
                         truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
                         faults=[f.spec for f in faults], notes=[note] if note else [],
                         thermal_rig=session.rig, thermal_cam=session.thermal_cam, reinspection=rplan)
+        if camera == "thermal":  # the frames ARE the thermal camera's: the patches need no rig
+            from inspector.thermal import ThermalRig
+
+            mr.thermal_rig = ThermalRig.from_angles((0.0, 0.0, 0.0))
         try:
             result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
         except KeyboardInterrupt:
@@ -167,11 +185,21 @@ def run(args: argparse.Namespace) -> int:
     tot = s["modules_total"]
     if "modules_with_verified_patch" in s and tot:
         s["coverage_verified"] = round(s["modules_with_verified_patch"] / tot, 4)
+    from inspector.mission.reinspect_flight import flown_by_phase_m, flown_distance_m
+
+    # every run: the flown path (telemetry) and its split by controller phase, so that two runs compare
+    s["flown_distance_m"] = round(flown_distance_m(run_dir), 1)
+    s["flown_by_phase_m"] = flown_by_phase_m(run_dir)
     if rplan is not None:
-        s["reinspection"] = reinspection_truth(run_dir, s["reinspection"], cfg, model)
+        s["reinspection"] = reinspection_truth(run_dir, s["reinspection"], cfg, model,
+                                               full_row_flown_m=full_row_flown)
         ri = s["reinspection"]
         s["success"] = bool(s["success"] and ri["closeups_verified"] == ri["closeups_planned"])
     write_summary(run_dir, s)
+    if rplan is not None:
+        from inspector.mission.report import replace_reinspection_section
+
+        replace_reinspection_section(run_dir, s["reinspection"])
     log.info("outcome %s | landed %s | coverage %.1f%% (%d/%d) | standoff RMS %s m | view p95 %s deg | "
              "setpoints %s Hz, p99 gap %s s", s["outcome"], s["landed"], 100 * s["coverage"],
              s["modules_with_valid_patch"], s["modules_total"], s["standoff_rms_m"], s["view_angle_err_p95_deg"],
@@ -183,16 +211,44 @@ def run(args: argparse.Namespace) -> int:
     if rplan is not None:
         ri = s["reinspection"]
         log.info("re-inspection: %d/%d close-ups saved, %d verified by the truth; flown %.0f m (plan %.0f m, "
-                 "full-row mission plan %.0f m)", ri["closeups_saved"], ri["closeups_planned"],
-                 ri["closeups_verified"], ri["flown_distance_m"], ri["plan_distance_m"],
-                 ri["full_row_plan_distance_m"])
+                 "full-row mission plan %.0f m: planned ratio %s, flown / full-row plan %s%s)", ri["closeups_saved"],
+                 ri["closeups_planned"], ri["closeups_verified"], ri["flown_distance_m"], ri["plan_distance_m"],
+                 ri["full_row_plan_distance_m"], ri["plan_ratio"], ri["flown_ratio_to_full_row_plan"],
+                 f", flown / flown full-row mission {ri['flown_ratio_to_full_row_flown']} "
+                 f"({ri['full_row_flown_distance_m']:.0f} m)" if full_row_flown is not None
+                 else "; --full-row-run RUN compares with a flown full-row mission")
+    log.info("flown %.1f m: %s", s["flown_distance_m"], ", ".join(f"{k} {v:.1f}" for k, v in s["flown_by_phase_m"].items()))
     print(f"run folder: {run_dir}")
     return 0 if s["success"] else 1
 
 
-def reinspection_truth(run_dir: Path, ri: dict, cfg, model) -> dict:
+def full_row_flown_distance_m(run: Path) -> tuple[str, float]:
+    """(the folder, its summary.json's ``flown_distance_m``) of a full-row mission's run folder; an
+    InspectorError naming the file and the field when it is missing or not a distance."""
+    import json
+    import math
+
+    from inspector.errors import InspectorError
+
+    path = Path(run) / "summary.json"
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InspectorError(f"--full-row-run {run}: {path} does not exist (not a run folder)") from None
+    except (OSError, ValueError) as e:
+        raise InspectorError(f"--full-row-run {run}: {path}: not readable JSON ({e})") from None
+    v = doc.get("flown_distance_m") if isinstance(doc, dict) else None
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+        raise InspectorError(f"{path}: flown_distance_m = {v!r} is not a flown distance > 0 m")
+    if isinstance(doc.get("reinspection"), dict):
+        raise InspectorError(f"{path}: a re-inspection's run, not a full-row mission's")
+    return str(run), float(v)
+
+
+def reinspection_truth(run_dir: Path, ri: dict, cfg, model, full_row_flown_m: tuple[str, float] | None = None) -> dict:
     """The summary's re-inspection fields with the sim truth: per close-up saved / GSD / view angle /
-    id verified, the flown distance (telemetry) and the full-row mission's planned distance."""
+    id verified, the flown distance (telemetry), the full-row mission's planned distance and, when
+    `full_row_flown_m` = (run folder, flown distance [m]) is given, the ratio to that flown distance."""
     import csv
 
     from inspector.mission.planner import planner_from_mission
@@ -212,4 +268,10 @@ def reinspection_truth(run_dir: Path, ri: dict, cfg, model) -> dict:
     out["closeups_wrong"] = sum(r["saved"] and not r["verified"] for r in rows)
     out["flown_distance_m"] = round(flown_distance_m(run_dir), 1)
     out["full_row_plan_distance_m"] = round(full.total_distance_m, 1)
+    out["plan_ratio"] = round(out["plan_distance_m"] / full.total_distance_m, 3) if full.total_distance_m else None
+    out["flown_ratio_to_full_row_plan"] = (round(out["flown_distance_m"] / full.total_distance_m, 3)
+                                           if full.total_distance_m else None)
+    if full_row_flown_m is not None:
+        out["full_row_run"], out["full_row_flown_distance_m"] = full_row_flown_m[0], round(full_row_flown_m[1], 1)
+        out["flown_ratio_to_full_row_flown"] = round(out["flown_distance_m"] / full_row_flown_m[1], 3)
     return out

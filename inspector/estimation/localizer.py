@@ -217,6 +217,13 @@ class Localizer:
         dt = max(0.0, t_s - st.t_s) if np.isfinite(st.t_s) else 0.0
         return Pose(st.r_world_from_cam, st.position_m + st.velocity_m_s * dt)
 
+    def reseed(self, t_s: float, pose: Pose) -> None:
+        """Restart the filter at `pose` (visual lock, no velocity until the next telemetry): the
+        ids its PnP poses came from were found shifted, and its state had followed them."""
+        self.filter = self.params.make_filter()
+        self.filter.predict(t_s)
+        self.filter.update_pnp(t_s, pose, 1.0, None)
+
     # ---------------------------------------------------------------- main entry
     def process(self, frame_index: int, t_s: float, observations: Detections | CorrespondenceSet | None,
                 telemetry: TelemetrySample | None = None, image: np.ndarray | None = None) -> PoseEstimate:

@@ -8,7 +8,9 @@ States, in order::
                       search along the row, else abort)
                    -> vision-closed-loop row inspection (carrot along the planned track in the
                       MODEL frame, shifted into the vehicle frame by the vision offset)
-    -> return (RTL) and land
+    -> return (the plan's rule, `planner.return_points_m`: level at the last point's height, at least
+       clear of the plant, to above home, in offboard) and land; the autopilot's RTL when the
+       mission was aborted or the planned return fails
 
 Loops, one task each in a TaskGroup: telemetry (latest value -> history + telemetry.csv),
 camera (latest frame), localizer (detector + association + EPnP/filter + patches in
@@ -39,11 +41,11 @@ from inspector.dashboard import MissionSnapshot, SnapshotBox, run_dashboard
 from inspector.errors import InspectorError, VehicleError
 from inspector.estimation.localizer import TelemetrySample
 from inspector.mission.guidance import (GuidanceParams, OffsetEstimator, RateLimiter, RowFollower, RowTrack,
-                                        make_setpoint)
+                                        make_setpoint, paced_speed_m_s)
 from inspector.mission.inspection import (AnchorConfirmation, FlightStats, FramePipeline, FrameResult,
                                           RowGeometryMetrics, TelemetryHistory, camera_position_from_telemetry,
                                           offset_plausible)
-from inspector.mission.planner import Plan, RowPlan
+from inspector.mission.planner import Plan, RowPlan, clear_height_m, return_points_m, straight_transit_clear
 from inspector.mission.row_check import AnchorRowCheck
 from inspector.mission.safety import Action, SafetyMonitor, SafetyParams, VehicleSnapshot, Watchdog
 
@@ -79,6 +81,9 @@ class ControllerParams:
     gnss_jump_tau_s : time constant absorbing jumps and dead-reckoning drift [s]
     settle_tol_m, settle_s : after the anchor confirmation the vehicle settles on the view point
         corrected by the vision offset within settle_tol_m (at most settle_s) before the row [m, s]
+    settle_speed_m_s : the setpoint's rate limit while a re-inspection segment settles: its anchor
+        confirmation holds the GNSS arrival point, so the settle flies the whole offset (PPA2: 5-7 m;
+        the confirmation's 0.5 m/s would not cover it within settle_s) [m/s]
     offboard_loss_hold : before take-off set COM_OBL_RC_ACT = 5, so that PX4 holds (instead of
         descending in POSCTL without RC) when the offboard setpoints stop (link loss, app stall)
     offboard_reentries : times the controller re-enters offboard after the autopilot switched to
@@ -114,6 +119,7 @@ class ControllerParams:
     offboard_loss_hold: bool = True
     settle_tol_m: float = 0.25
     settle_s: float = 8.0
+    settle_speed_m_s: float = 1.5
     gnss_jump_m: float = 1.5
     gnss_jump_tau_s: float = 60.0
     offboard_reentries: int = 3
@@ -147,6 +153,9 @@ class _Shared:
     phase: str = "preflight"
     mode: str = "vision"  # vision | hold | gnss_only
     target_model_m: np.ndarray | None = None
+    # the vision offset the setpoints are built with while it is held (the anchor confirmation: the
+    # target stays a fixed GNSS point while the offset is being built); None: the live offset
+    setpoint_offset_m: np.ndarray | None = None
     target_speed_m_s: float = 2.0
     yaw_deg: float = 0.0
     gimbal_pitch_deg: float = -45.0
@@ -162,6 +171,7 @@ class _Shared:
     gnss_lost_since: float | None = None
     setpoint_rate_hz: float = 0.0
     proc_fps: float = 0.0
+    frame_intervals_s: tuple[float, ...] = ()  # between the processed frames of the last 5 s [s]
     modules_done: int = 0
     row: int | None = None
 
@@ -289,6 +299,8 @@ class MissionController:
                                           params.row_check_min_gain, params.row_check_max_miss_ratio)
                            if params.row_check_frames else None)
         self.row_checks: list[dict] = []  # per row: frames, scores per row shift, shift applied, duration_s
+        # height (model frame) above which transits may be flown straight and the return is flown level
+        self.clear_z_m = clear_height_m(plant, plan.params.return_clearance_m)
 
     # ------------------------------------------------------------------ helpers
     def now(self) -> float:
@@ -299,6 +311,14 @@ class MissionController:
         self.events.append(line)
         self.run.event(self.now(), text)
         log.log(level, text)
+
+    def paced_speed_m_s(self, planned_m_s: float) -> float:
+        """The row speed for the processing rate now (`guidance.paced_speed_m_s`); before two frame
+        intervals are known, the mean rate (at least 0.5 fps) sets it."""
+        mm = self.cfg.planner.max_move_per_frame_m
+        if len(self.sh.frame_intervals_s) < 2:
+            return min(planned_m_s, mm * max(self.sh.proc_fps, 0.5))
+        return paced_speed_m_s(planned_m_s, mm, self.sh.frame_intervals_s)
 
     def set_phase(self, phase: str) -> None:
         self.sh.phase = phase
@@ -453,6 +473,7 @@ class MissionController:
             rate.append(now)
             rate = [x for x in rate if now - x < 5.0]
             self.sh.proc_fps = (len(rate) - 1) / max(rate[-1] - rate[0], 1e-3) if len(rate) > 1 else 0.0
+            self.sh.frame_intervals_s = tuple(float(b - a) for a, b in zip(rate, rate[1:]))
             self.stats.detector_ms.append(r.detector_ms)
             self.stats.frame_t_s.append(r.t_s - self.t0)
             est = r.estimate
@@ -493,7 +514,7 @@ class MissionController:
                 # pace the row by the processed frames: at most max_move_per_frame_m per frame at the
                 # measured rate, and a stop ~3 frame-moves past the last processed frame if frames stop
                 mm = self.cfg.planner.max_move_per_frame_m
-                fol.speed_m_s = min(fol.track.speed_m_s, mm * max(self.sh.proc_fps, 0.5))
+                fol.speed_m_s = self.paced_speed_m_s(fol.track.speed_m_s)
                 fol.s_limit_m = fol.track.progress_m(r.cam_vehicle_m + self.offset_now()) + 3.0 * mm
             self.sh.last_result = r
             if self.sh.results is not None:
@@ -507,7 +528,7 @@ class MissionController:
     def _setpoint(self, now_s: float):
         """The setpoint of this tick (vehicle NED) for the current phase, or None (not in offboard)."""
         sh = self.sh
-        off = self.offset_now()
+        off = self.offset_now() if sh.setpoint_offset_m is None else sh.setpoint_offset_m
         cam_v = self.cam_vehicle_now()
         if sh.phase == "inspect" and sh.follower is not None:
             cam_model = cam_v + off if cam_v is not None else None
@@ -686,6 +707,12 @@ class MissionController:
         self.pipeline.start_row(rp, init=init)
         self.pipeline.ids_provisional = self._row_check is not None and not self._fixed_mount
 
+    def climb_first(self, cur_model_m, target_model_m) -> bool:
+        """Whether a transit climbs at its start point before crossing: when the target is higher and the
+        straight line could come nearer the plant than `clear_z_m` (`straight_transit_clear`)."""
+        return target_model_m[2] > cur_model_m[2] + 0.5 and \
+            not straight_transit_clear(cur_model_m, target_model_m, self.clear_z_m)
+
     def _vehicle_dist_to(self, p_model: np.ndarray) -> float:
         cam_v = self.cam_vehicle_now()
         if cam_v is None:
@@ -723,10 +750,57 @@ class MissionController:
             await asyncio.sleep(0.05)
         return True
 
-    async def _confirm_anchor(self, rp: RowPlan, anchor_m, conf, init: str, what: str, what_abort: str) -> bool:
+    def _anchor_accept(self, rp: RowPlan) -> Callable[[FrameResult], bool]:
+        """Which frames' poses count for the anchor confirmation of `rp`: the plausible ones, and when
+        the row check follows (a gimbal to tilt), also those whose offset is within the GNSS + model
+        budget plus one row's reach (`AnchorRowCheck.reach_m`): a GNSS error beyond the budget makes
+        the right row look implausible, and the check then decides the row against the plant. Measured:
+        the short-plant flight (seed 2, 6.4 m true offset, 6 m budget) returned after the bounded
+        search when the association labelled the row right (CI, two flights in parallel)."""
+        if self._row_check is None or self._fixed_mount:
+            return lambda r: bool(r.plausible)
+        bound_m = self.p.max_offset_m + self._row_check.reach_m(rp.row)
+
+        def accept(r: FrameResult) -> bool:
+            est = r.estimate
+            if r.plausible:
+                return True
+            if est.status != "pnp" or est.pose is None or r.cam_vehicle_m is None:
+                return False
+            return offset_plausible(est.pose.position_m - r.cam_vehicle_m, self.gnss_jump_m, bound_m)
+        return accept
+
+    async def _confirm_anchor(self, rp: RowPlan, anchor_m, conf, init: str, what: str, what_abort: str,
+                              hold_arrival: bool = False) -> bool:
         """Feed processed frames to `conf` (AnchorConfirmation-like) until it confirms; after
         anchor_timeout_s search +- anchor_search_m along the row (the association restarted with
-        `init` at each search point), RTL after anchor_search_s more (False: aborted)."""
+        `init` at each search point), RTL after anchor_search_s more (False: aborted).
+
+        `hold_arrival` (the re-inspection's segments): the setpoints hold the vision offset of the
+        arrival meanwhile (`_Shared.setpoint_offset_m`): the vehicle stays on its GNSS arrival point
+        (the search moves it along the row from there) while the unconfirmed, maybe one row off,
+        offset is built. Steering under that offset, it flew towards the unchecked view point at up to
+        2.3 m/s and came back after the row check (PPA2 flight: 3.3 m). At the end the setpoint
+        continues from the same GNSS point in the frame of the built offset. The main mission steers
+        under the offset being built (False): held, the PPA1 demo (`inspector sim missions/ppa1.toml`,
+        U-Net, 2026-12-22) never confirmed its bench end from the GNSS arrival point, ~3 m from the
+        view point, and returned; steering, it flew 3.1 m in the anchor phase and completed 154/154."""
+        if not hold_arrival:
+            return await self._confirm_anchor_held(rp, anchor_m, conf, init, what, what_abort)
+        self.sh.setpoint_offset_m = self.offset_now().copy()
+        try:
+            return await self._confirm_anchor_held(rp, anchor_m, conf, init, what, what_abort)
+        finally:
+            self.release_setpoint_offset()
+
+    def release_setpoint_offset(self) -> None:
+        """The setpoints follow the live vision offset again (`_Shared.setpoint_offset_m`), the rate
+        limiter moved so that the setpoint stays where it is in the vehicle (GNSS) frame."""
+        held, self.sh.setpoint_offset_m = self.sh.setpoint_offset_m, None
+        if held is not None and self._limiter._last is not None:
+            self._limiter.reset(self._limiter._last - held + self.offset_now())
+
+    async def _confirm_anchor_held(self, rp: RowPlan, anchor_m, conf, init: str, what: str, what_abort: str) -> bool:
         sh = self.sh
         sh.results = asyncio.Queue(maxsize=1)
         axis = RowTrack(np.asarray(rp.start_m, float), np.asarray(rp.end_m, float), rp.yaw_deg, rp.gimbal_pitch_deg,
@@ -760,10 +834,14 @@ class MissionController:
         self.pipeline.confirm_anchor()
         return True
 
-    async def _settle_at(self, p_model) -> bool:
+    async def _settle_at(self, p_model, speed_m_s: float | None = None) -> bool:
         """Hold `p_model` until the vehicle is within settle_tol_m of it or settle_s passed
-        (False: the mission was aborted meanwhile)."""
+        (False: the mission was aborted meanwhile). `speed_m_s`: the setpoint's rate limit meanwhile
+        (the re-inspection's `settle_speed_m_s` after a held confirmation); None keeps the current one
+        (the main mission: the confirmation's)."""
         t_set = time.monotonic()
+        if speed_m_s is not None:
+            self._limiter.max_rate_m_s = float(speed_m_s)
         while self._vehicle_dist_to(p_model) > self.p.settle_tol_m and time.monotonic() - t_set < self.p.settle_s:
             if self.sh.abort is not None:
                 return False
@@ -846,7 +924,7 @@ class MissionController:
                 self.event(f"no gimbal: the camera is taken as a fixed mount at the planned pitch "
                            f"{rp.gimbal_pitch_deg:.1f} deg, heading = vehicle yaw", logging.WARNING)
         cur = self.cam_vehicle_now() + self.offset_now()
-        if anchor[2] > cur[2] + 0.5:  # climb first, then cross
+        if self.climb_first(cur, anchor):  # climb first, then cross
             if not await self._goto(np.array([cur[0], cur[1], anchor[2]]), self.cfg.planner.transit_speed_m_s,
                                     "climb to transit height"):
                 return False
@@ -857,7 +935,7 @@ class MissionController:
         self.start_association(rp, init)  # association starts here, with the bench end in view
         self.set_phase(f"anchor row {rp.row}")
         self.monitor.set_vision_required(False)
-        conf = AnchorConfirmation(self.p.anchor_frames)
+        conf = AnchorConfirmation(self.p.anchor_frames, accept=self._anchor_accept(rp))
         track = RowTrack(np.asarray(rp.start_m, float), np.asarray(rp.end_m, float), rp.yaw_deg, rp.gimbal_pitch_deg,
                          rp.speed_m_s)
         if not await self._confirm_anchor(rp, anchor, conf, init, "bench end", f"row {rp.row}: bench end"):
@@ -891,11 +969,12 @@ class MissionController:
                    f"{np.round(self.offset_now(), 2).tolist()} m")
         # 4. vision-closed-loop row inspection
         self.set_phase("inspect")
-        speed_cap = self.cfg.planner.max_move_per_frame_m * max(self.sh.proc_fps, 0.5)
-        speed = min(rp.speed_m_s, speed_cap)
+        speed = self.paced_speed_m_s(rp.speed_m_s)
         if speed < rp.speed_m_s - 1e-3:
-            self.event(f"row speed {speed:.2f} m/s (planned {rp.speed_m_s:.2f}): processing at {self.sh.proc_fps:.1f} fps",
-                       logging.WARNING)
+            iv = self.sh.frame_intervals_s
+            p80 = f", 80 % of the frame intervals <= {np.percentile(iv, 80.0):.2f} s" if len(iv) >= 2 else ""
+            self.event(f"row speed {speed:.2f} m/s (planned {rp.speed_m_s:.2f}): processing at "
+                       f"{self.sh.proc_fps:.1f} fps{p80}", logging.WARNING)
         track = RowTrack(track.start_m, track.end_m, rp.yaw_deg, rp.gimbal_pitch_deg, rp.speed_m_s)
         ok = await self._follow_track(track, speed, f"end of row {rp.row}")
         # (patches of the last frames at the row end are still saved)
@@ -986,6 +1065,19 @@ class MissionController:
                 span[1] = time.monotonic()
         if not v.latest.in_air:
             return
+        # a completed mission flies the plan's return and lands; else (or when that fails) the autopilot's RTL
+        if self.sh.abort is None and outcome == "completed" and self.sh.gnss_lost_since is None \
+                and v.offboard_active and v.latest.flight_mode == "OFFBOARD":
+            try:
+                if await self._planned_return():
+                    self.set_phase("landing")
+                    await v.land()
+                    self.event("above home: landing")
+                    await self._wait_landed()
+                    return
+                self.event("planned return interrupted: the autopilot takes over", logging.WARNING)
+            except (InspectorError, VehicleError) as e:
+                self.event(f"planned return failed ({e}): the autopilot takes over", logging.WARNING)
         action = self.sh.abort or "rtl"
         self.set_phase("return" if action in ("rtl", "autopilot") else "landing")
         try:
@@ -1005,9 +1097,37 @@ class MissionController:
             except VehicleError as e2:
                 self.event(f"land command failed too: {e2}", logging.ERROR)
         self.set_phase("landing")
-        landed = await v.wait_landed(self.p.land_timeout_s)
+        await self._wait_landed()
+
+    async def _wait_landed(self) -> None:
+        """Wait (bounded by `land_timeout_s`) for landed + disarmed, and log which it was."""
+        landed = await self.vehicle.wait_landed(self.p.land_timeout_s)
         self.event("landed and disarmed" if landed else "not landed within the timeout",
                    logging.INFO if landed else logging.ERROR)
+
+    async def _planned_return(self) -> bool:
+        """Fly the plan's return rule in offboard (`return_points_m`): from here, level at the current
+        height (at least `clear_z_m`, climbing first where lower) to above the take-off point. Home is
+        a GNSS position: the target is home in the vehicle frame (home + vision offset in the model
+        frame), the height is in the model frame (clear of the plant). Phase "transit home": the
+        safety monitor and the offboard watch act as on any transit. False (the caller hands over to
+        the autopilot) on an abort or when the autopilot left offboard; InspectorError on a timeout."""
+        self.set_phase("transit home")
+        cur = self.cam_vehicle_now()
+        if cur is None:
+            return False
+        off = self.offset_now()
+        home_model = self.home_model_m + np.array([off[0], off[1], 0.0])
+        pts = return_points_m(cur + off, home_model, self.clear_z_m)
+        self.event(f"planned return: level at z = {pts[-2][2]:.1f} m to above home (plant frame, vision offset "
+                   f"applied; the modules are cleared above {self.clear_z_m:.1f} m), then land")
+        self.sh.follower = None
+        speed = self.cfg.planner.transit_speed_m_s
+        *climb, above_home = pts[1:-1]
+        for p in climb:
+            if not await self._goto(p, speed, "return climb"):
+                return False
+        return await self._arrive(above_home, speed, "above home") and self.vehicle.latest.flight_mode == "OFFBOARD"
 
     async def _safe_end(self, interrupted: bool = False) -> None:
         """After an error or Ctrl-C: hold, then return (or land without GNSS); never leave it flying offboard."""
@@ -1059,23 +1179,25 @@ class MissionRun:
 
 
 def check_thermal_source(mr: MissionRun) -> bool:
-    """Whether the run cuts radiometric patches (``mission.camera = "both"``); raises a ConfigError
-    before anything flies when the camera source delivers no thermal frames (e.g. `inspector fly`
-    with a cv2 camera: there is no thermal source for a real vehicle yet)."""
+    """Whether the run cuts radiometric patches (``mission.camera = "both"`` or ``"thermal"``);
+    raises a ConfigError before anything flies when the camera source delivers no thermal frames
+    (e.g. `inspector fly` with a cv2 camera: there is no thermal source for a real vehicle yet).
+
+    With ``"thermal"`` the frames themselves are the thermal camera's (the source's image is the
+    8-bit view of its radiometric frame, `sitl.camera.SimCamera` with ``primary="thermal"``):
+    detection, localization and guidance run on them, and `mr.cam` is the thermal camera."""
     from inspector.errors import ConfigError
 
     camera = getattr(mr.cfg.mission, "camera", "rgb")
-    if camera == "thermal":
-        # flying it on the RGB pipeline would silently be a different mission than the one asked for
-        raise ConfigError("mission.camera = 'thermal': localizing on the thermal frames needs thermal detector "
-                          "weights, which do not ship yet; use mission.camera = 'both' (localize on RGB, "
-                          "radiometric patches from the thermal camera). `inspector plan` plans 'thermal' missions.")
-    if camera != "both":
+    if camera not in ("both", "thermal"):
         return False
     if not getattr(mr.camera, "provides_thermal", False) or mr.thermal_rig is None or mr.thermal_cam is None:
-        raise ConfigError(f"mission.camera = 'both': the camera source ({type(mr.camera).__name__}) delivers no "
+        raise ConfigError(f"mission.camera = {camera!r}: the camera source ({type(mr.camera).__name__}) delivers no "
                           f"thermal frames (only `inspector sim` simulates the thermal camera yet); fly with "
                           f"mission.camera = 'rgb' or use inspector sim")
+    if camera == "thermal" and getattr(mr.camera, "primary", "rgb") != "thermal":
+        raise ConfigError("mission.camera = 'thermal': the camera source's frames are RGB; localizing on them "
+                          "would be another mission than the one asked for (a thermal-primary source is needed)")
     return True
 
 
@@ -1111,7 +1233,12 @@ def prepare_run_folder(mr: MissionRun, source: str) -> tuple[object, object, obj
                           notes=f"recorded by inspector {source} ({mr.detector_name})")
         flight.write_camera(mr.cam)
         flight.write_plant(mr.plant)
-    store = PatchStore(rd, PatchParams())
+    params = PatchParams()
+    if getattr(mr.cfg.mission, "camera", "rgb") == "thermal":
+        # the patches are cut from the thermal 8-bit view, where saturated pixels are the hottest
+        # spots (the defects the flight is for), not a sun glare: no glare criterion
+        params = dataclasses.replace(params, max_glare_fraction=1.0)
+    store = PatchStore(rd, params)
     return run, flight, store
 
 
@@ -1133,7 +1260,7 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
         mr.thermal_cam.save(Path(mr.run_dir) / "thermal_camera.json")
     run, flight, store = prepare_run_folder(mr, source)
     pipeline = FramePipeline(mr.plant, mr.cam, mr.detector, LocalizerParams.from_config(mr.cfg.localization), store,
-                             run, flight, thermal=thermal)
+                             run, flight, patch_params=store.params, thermal=thermal)
     ctl = MissionController(mr.cfg, mr.plant, mr.plan, pipeline, mr.camera, run, flight, mr.params, mr.headless,
                             mr.truth_probe, mr.on_phase)
     mr.controller = ctl

@@ -193,6 +193,39 @@ class RowFollower:
         return self.track.length_m - self.track.progress_m(cam_model_m) <= self.params.arrive_tol_m
 
 
+def paced_speed_m_s(planned_m_s: float, max_move_per_frame_m: float, frame_intervals_s,
+                    slowest_interval_s: float = 2.0) -> float:
+    """Row speed that keeps the motion between processed frames under `max_move_per_frame_m`.
+
+    The pace comes from the 80th percentile of the recent frame intervals, not from the mean
+    rate: under CPU load the intervals scatter, and the long ones are where the LK tracks can no
+    longer bridge the motion (PX4 SITL on a loaded 2-core CI machine: 2.1 fps on average with
+    0.7 s gaps at 0.79 m/s, i.e. 0.55 m moves, tracks dropped five times in one row and the ids
+    lost). One stall is an outlier the percentile skips (the gap handling deals with it).
+
+    Parameters
+    ----------
+    planned_m_s : planned along-row speed [m/s]
+    max_move_per_frame_m : maximum motion between processed frames [m]
+    frame_intervals_s : recent intervals between processed frames [s] (any order; fewer than two
+        give the planned speed: nothing measured yet)
+    slowest_interval_s : intervals are capped here so a stopped pipeline still leaves a crawl [s]
+
+    Returns
+    -------
+    speed [m/s], at most `planned_m_s`
+    """
+    if planned_m_s < 0.0 or max_move_per_frame_m <= 0.0:
+        raise ValueError(f"planned_m_s = {planned_m_s} must be >= 0 and max_move_per_frame_m = "
+                         f"{max_move_per_frame_m} > 0")
+    dt = np.asarray(list(frame_intervals_s), float)
+    dt = dt[np.isfinite(dt) & (dt > 0.0)]
+    if dt.size < 2:
+        return float(planned_m_s)
+    pace_s = min(float(np.percentile(dt, 80.0)), slowest_interval_s)
+    return float(min(planned_m_s, max_move_per_frame_m / pace_s))
+
+
 def make_setpoint(p_model_m: np.ndarray, v_model_m_s: np.ndarray, offset_m: np.ndarray, home_model_m: np.ndarray,
                   yaw_deg: float, gimbal_pitch_deg: float) -> Setpoint:
     """Position + velocity feed-forward setpoint in the vehicle's NED frame."""

@@ -16,12 +16,14 @@ Everything here is synchronous; the controller runs `FramePipeline.process` in
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import logging
 import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,7 +82,7 @@ def mission_unet_width(d, cam: CameraModel, plant: Plant, plan=None) -> int:
     return max(widths)
 
 
-def build_detector(cfg, method: str, cam: CameraModel, plant: Plant, plan=None):
+def build_detector(cfg, method: str, cam: CameraModel, plant: Plant, plan=None, camera: str = "rgb"):
     """The detector the mission flies with, or a WeightsError telling what to do instead.
 
     Parameters
@@ -90,6 +92,9 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant, plan=None):
     cam : the camera model of the frames
     plant : the model plant (module size for the edge method)
     plan : the mission plan (the module size seen from its passes, for `unet_input_width = "auto"`)
+    camera : the frames' camera, "rgb" or "thermal" (``mission.camera = "thermal"``: the thermal
+        U-Net ``[models.unet_thermal]`` at its manifest content size, the edge method's
+        "thermal" preset; YOLO has no thermal weights)
     """
     from inspector.vision.detector import make_detector
 
@@ -98,13 +103,23 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant, plan=None):
         mods = plant.modules
         w = float(np.median([m.width_m for m in mods]))
         h = float(np.median([m.height_m for m in mods]))
-        return make_detector("edge", camera=cam, max_dim_px=d.edge_max_dim_px, module_size_m=(w, h))
+        kw = {"preset": "thermal"} if camera == "thermal" else {}
+        return make_detector("edge", camera=cam, max_dim_px=d.edge_max_dim_px, module_size_m=(w, h), **kw)
     manifest = Path(d.weights_dir) / "manifest.toml" if d.weights_dir else None
     if manifest is None:
         from inspector.weights import default_weights_dir
 
         manifest = default_weights_dir() / "manifest.toml"
     try:
+        if method == "unet" and camera == "thermal":
+            from inspector.vision.unet import manifest_unet_sizes
+
+            sizes = manifest_unet_sizes(d.unet_input_width, "unet_thermal", manifest)
+            logging.getLogger("inspector.mission").info("thermal U-Net input width %d px", sizes["content_size"][0])
+            return make_detector("unet", manifest=manifest, model="unet_thermal", threshold=d.unet_threshold, **sizes)
+        if method == "yolo" and camera == "thermal":
+            raise WeightsError("no YOLO weights for thermal frames ship; fly mission.camera = 'thermal' with "
+                               "--detector unet or edge")
         if method == "unet":
             from inspector.vision.unet import unet_sizes
 
@@ -122,7 +137,7 @@ def build_detector(cfg, method: str, cam: CameraModel, plant: Plant, plan=None):
 
 
 def mission_detector(cfg, requested: str | None, cam: CameraModel, plant: Plant,
-                     plan=None) -> tuple[object, str, str]:
+                     plan=None, camera: str = "rgb") -> tuple[object, str, str]:
     """The mission's detector: `requested` (--detector) or the configured `detector.method`.
 
     A configured (not requested) learned detector whose weights are missing or unusable falls
@@ -135,22 +150,27 @@ def mission_detector(cfg, requested: str | None, cam: CameraModel, plant: Plant,
     """
     method = requested or cfg.detector.method
     try:
-        return build_detector(cfg, method, cam, plant, plan), method, ""
+        return build_detector(cfg, method, cam, plant, plan, camera), method, ""
     except WeightsError as e:
         if requested or method == "edge":
             raise
         note = f"detector fallback: the configured detector {method!r} cannot start ({e}); flying with the edge method"
-        return build_detector(cfg, "edge", cam, plant), "edge", note
+        return build_detector(cfg, "edge", cam, plant, camera=camera), "edge", note
 
 
 # --------------------------------------------------------------------------- telemetry
 
 
 class TelemetryHistory:
-    """Recent telemetry samples (monotonic t_s) with interpolation to a frame time (thread-safe)."""
+    """Recent telemetry samples (monotonic t_s) with interpolation to a frame time (thread-safe).
+
+    Queries look only at the samples around their interval (bisection on the sample times): the
+    dead reckoning asks for displacements on every processed frame, and copying a full history
+    (3000 samples) per query cost ~4 ms each."""
 
     def __init__(self, maxlen: int = 3000) -> None:
         self._d: deque[TelemetrySample] = deque(maxlen=maxlen)
+        self._t: deque[float] = deque(maxlen=maxlen)  # the samples' t_s, for bisection
         self._lock = threading.Lock()
 
     def add(self, s: TelemetrySample) -> None:
@@ -158,39 +178,77 @@ class TelemetryHistory:
             if self._d and s.t_s <= self._d[-1].t_s:
                 return
             self._d.append(s)
+            self._t.append(float(s.t_s))
 
     def latest(self) -> TelemetrySample | None:
         with self._lock:
             return self._d[-1] if self._d else None
 
+    def _window(self, t0_s: float, t1_s: float) -> tuple[list[TelemetrySample], bool]:
+        """The samples from the last one at or before t0_s to the first one at or after t1_s (those
+        inside included), and whether the history reaches back to t0_s (within 0.2 s)."""
+        with self._lock:
+            if not self._d:
+                return [], False
+            i0 = max(bisect.bisect_right(self._t, t0_s) - 1, 0)
+            i1 = min(bisect.bisect_left(self._t, t1_s), len(self._d) - 1)
+            covers = self._t[0] <= t0_s + 0.2
+            return [self._d[i] for i in range(i0, i1 + 1)], covers
+
     def displacement_enu_m(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """Vehicle displacement (ENU) from t0_s to t1_s, the trapezoid integral of the telemetry
         velocity [m]; None when the history does not cover the interval or has no velocity."""
-        with self._lock:
-            d = list(self._d)
-        if len(d) < 2 or t1_s <= t0_s or d[0].t_s > t0_s + 0.2:
+        if t1_s <= t0_s:
+            return None
+        d, covers = self._window(t0_s, t1_s)
+        if not covers or len(d) < 1:
             return None
         ts = np.array([s.t_s for s in d])
         v = np.array([[s.ve_m_s, s.vn_m_s, -s.vd_m_s] for s in d], float)
         if not np.isfinite(v).all():
             return None
+        if len(d) == 1:  # one sample for the whole interval (past the newest): its velocity
+            return v[0] * (t1_s - t0_s)
         grid = np.concatenate([[t0_s], ts[(ts > t0_s) & (ts < t1_s)], [t1_s]])
         vg = np.stack([np.interp(grid, ts, v[:, i]) for i in range(3)], axis=1)
         return ((vg[1:] + vg[:-1]) * 0.5 * np.diff(grid)[:, None]).sum(axis=0)
 
+    def gnss_displacement_enu_m(self, t0_s: float, t1_s: float, to_enu) -> np.ndarray | None:
+        """Vehicle displacement (ENU) from t0_s to t1_s from the reported positions [m]: the positions
+        interpolated at both times (`to_enu(lon_deg, lat_deg, alt_m)` -> plant-frame metres), past the
+        newest sample continued with its velocity; None when the history does not cover t0_s."""
+        if t1_s <= t0_s:
+            return None
+        with self._lock:
+            if len(self._d) < 2 or self._t[0] > t0_s + 0.2:
+                return None
+            t_newest = self._t[-1]
+        a = self.at(t0_s)
+        t_end = min(t1_s, t_newest)
+        b = self.at(max(t_end, t0_s))
+        if a is None or b is None or not np.isfinite([a.lat_deg, a.lon_deg, a.alt_m, b.lat_deg, b.lon_deg,
+                                                       b.alt_m]).all():
+            return None
+        out = (np.asarray(to_enu(b.lon_deg, b.lat_deg, b.alt_m), float).reshape(3)
+               - np.asarray(to_enu(a.lon_deg, a.lat_deg, a.alt_m), float).reshape(3))
+        if t1_s > t_end:
+            rest = self.displacement_enu_m(max(t_end, t0_s), t1_s)
+            if rest is None:
+                return None
+            out = out + rest
+        return out
+
     def at(self, t_s: float) -> TelemetrySample | None:
         """Linear interpolation (angles through the wrap) at t_s; the newest sample when t_s is newer."""
         with self._lock:
-            d = list(self._d)
-        if not d:
-            return None
-        if t_s >= d[-1].t_s:
-            return d[-1]
-        if t_s <= d[0].t_s:
-            return d[0]
-        ts = np.array([s.t_s for s in d])
-        k = int(np.searchsorted(ts, t_s))
-        a, b = d[k - 1], d[k]
+            if not self._d:
+                return None
+            if t_s >= self._t[-1]:
+                return self._d[-1]
+            if t_s <= self._t[0]:
+                return self._d[0]
+            k = bisect.bisect_left(self._t, t_s)
+            a, b = self._d[k - 1], self._d[k]
         f = (t_s - a.t_s) / max(b.t_s - a.t_s, 1e-9)
         vals = {}
         for name in TelemetrySample.__dataclass_fields__:
@@ -285,7 +343,31 @@ class FramePipeline:
         self._reacquire_note = ""
         self._unseeded_since_s: float | None = None
         self._seeded_t_s: float | None = None  # frame time of the last seed from a predicted pose
-        self.tel_history: TelemetryHistory | None = None  # velocities for dead reckoning over gaps
+        self.tel_history: TelemetryHistory | None = None  # positions and velocities for dead reckoning over gaps
+        # dead reckoning over frame gaps: the telemetry velocity integral, or the reported positions'
+        # difference where those followed the vision poses of the last seconds better
+        # (`dead_reckoning_source`). Measured on PX4 SITL SIH under CPU load (2 cores, another test
+        # worker running): its velocity integral over-stated the motion of its own reported position (from
+        # which the sim camera renders) by 25-75 % (5.58 m against 4.45 m over 8 s) and seeded the ids
+        # one column ahead after 0.7 s gaps (ids 71 %); its positions matched the camera's motion to 9 mm
+        # (p90, 115 gaps). In the embedded simulator the velocity is exact and the GNSS error wanders
+        # (0.66 m in 6 s after a 5 m jump): the velocity there.
+        self.dr_baseline_s = 2.0  # vision pairs this far apart check the two sources [s]
+        self.dr_jump_m = 0.5  # positions further than this + dr_velocity_tol x |velocity integral| from it:
+        self.dr_velocity_tol = 0.5  # ... a GNSS jump inside the gap, the velocity integral then [m], [-]
+        self._vision_track: deque[tuple[float, np.ndarray]] = deque(maxlen=60)  # accepted PnP (t_s, position)
+        self._dr_source: tuple[float, str] | None = None  # (newest vision t_s it was decided on, source)
+        # an accepted PnP pose this many columns from the dead-reckoned one (last accepted PnP + the
+        # telemetry displacement, at most dr_baseline_s old) means the ids were carried to the
+        # neighbouring columns while the filter followed them. Measured: an 8 m/s gust in a fault
+        # flight under CPU load (2 fps, 0.33-1 s frame intervals) shifted every id one column per
+        # frame for three frames, the filtered pose went 3 m along the row and 16 of 30 patches showed
+        # the neighbouring module; every PnP pose was accepted
+        # the dead reckoning's own error grows with its displacement (PX4 SITL under load overstated
+        # its velocity 25-75 %, see above): the bound widens by id_jump_dr_frac of it
+        self.id_jump_cols = 0.6  # [-]
+        self.id_jump_dr_frac = 0.2  # [-]
+        self.n_id_jumps = 0
         self.n_reanchors = 0
         self.n_reacquires = 0  # fresh associators allowed to initialise at gaps/ends after the anchor
         # the row's ids are not verified yet (a row check follows the anchor): detections.jsonl marks the
@@ -295,7 +377,8 @@ class FramePipeline:
         self._assoc_params: AssociationParams | None = None
         self._anchored = False  # the association had ids in this row (an anchor was seen)
         self.anchor_confirmed = False  # the controller confirmed the row's anchor (`confirm_anchor`)
-        self._ref: tuple[float, Pose] | None = None  # (t_s, filtered pose) of the last accepted PnP frame
+        # (t_s, PnP pose) of the last accepted PnP frame (the row check sets its own)
+        self._ref: tuple[float, Pose] | None = None
         self._last_t_s: float | None = None
         # optional replacement of `process` (frame, tel, save_patches) -> FrameResult; the re-inspection
         # close-ups install one (inspector.mission.reinspect_flight.CloseupFrames), None: the normal chain
@@ -310,12 +393,15 @@ class FramePipeline:
         self.anchor_confirmed = False
         self._last_t_s = None
         self._ref = None
+        self._vision_track.clear()
+        self._dr_source = None
         self._n_rejected = 0
         self._unseeded_since_s = None
         self.ids_provisional = False
         self._recent_dt_s = []
         self._frame_dt_s = None
         self._col_m = float(np.median([self.plant.modules[i].width_m for i in self.plant.row_modules(rp.row)]))
+        self._row_z_m = float(np.mean(self.plant.corners_m[list(self.plant.row_modules(rp.row))][:, :, 2]))
 
         def assoc(frame, t_s, dets, image, pred):
             was = self.associator.initialised
@@ -365,16 +451,70 @@ class FramePipeline:
         self.associator = self._new_associator(dataclasses.replace(self._assoc_params, init="none"))
         return self.associator.update(frame, t_s, dets, image, pred)
 
+    def _repair_id_jump(self, t_s: float, association, est: PoseEstimate) -> tuple[PoseEstimate, str]:
+        """Check an accepted PnP pose against the dead-reckoned one; where it is more than
+        `id_jump_cols` columns (+ `id_jump_dr_frac` of the dead-reckoned displacement) off along the
+        ground and most tracked ids differ from the ones the dead-reckoned pose gives (which needs
+        that pose to project within 0.3 columns of the detections: `pose_assignment`), those ids
+        replace them, the filter restarts at the dead-reckoned pose and this frame's estimate is
+        returned as rejected (no offset update, no patches).
+        Returns (estimate, note)."""
+        if (est.status != "pnp" or est.pose_pnp is None or not self.anchor_confirmed or self._ref is None
+                or t_s - self._ref[0] > self.dr_baseline_s):
+            return est, ""
+        dr = self._dead_reckoned(t_s)
+        if dr is None:
+            return est, ""
+        # compared where the optical axes meet the row's height: a PnP pose on shifted ids splits the
+        # shift between its position and its attitude (at 16 m, a 1 m column is 3.6 deg), the point
+        # it looks at moves by the whole column
+        aim_off = aim_point_m(est.pose_pnp, self._row_z_m) - aim_point_m(dr, self._row_z_m)
+        off_m = float(np.linalg.norm(aim_off[:2]))
+        moved_m = float(np.linalg.norm((dr.position_m - self._ref[1].position_m)[:2]))
+        if off_m <= self.id_jump_cols * self._col_m + self.id_jump_dr_frac * moved_m:
+            return est, ""
+        assign = pose_assignment(self.associator, association, dr)
+        common, wrong = id_disagreement(self.associator.track_k, assign)
+        if not common or wrong <= 0.5 * common:
+            return est, ""
+        self.associator.track_k = dict(assign)
+        self.localizer.reseed(t_s, dr)
+        self.n_id_jumps += 1
+        self.n_reanchors += 1
+        note = (f"PnP pose {off_m:.2f} m from the dead-reckoned one ({self.dead_reckoning_source()} displacement "
+                f"since the last accepted pose) and {wrong}/{common} ids disagree with it: ids replaced "
+                f"({len(assign)} modules), filter restarted there")
+        return dataclasses.replace(est, pose=dr, status="rejected", reason="ids jumped"), note
+
     def _dead_reckoned(self, t_s: float, r_world_from_cam: np.ndarray | None = None) -> Pose | None:
-        """The last accepted vision pose moved by the telemetry displacement since (GNSS velocity:
-        immune to GNSS position jumps), with its attitude or `r_world_from_cam`; None without."""
+        """The last accepted vision pose moved by the telemetry displacement since (`moved_since`),
+        with `r_world_from_cam`, else its own attitude turned by the telemetry camera rotation since
+        (`rotated_since`); None without a displacement."""
         if self._ref is None:
             return None
-        d = self._moved_since(self._ref[0], t_s)
+        d = self.moved_since(self._ref[0], t_s)
         if d is None:
             return None
-        r = self._ref[1].r_world_from_cam if r_world_from_cam is None else r_world_from_cam
+        r = self.rotated_since(self._ref[0], t_s, self._ref[1].r_world_from_cam) if r_world_from_cam is None \
+            else r_world_from_cam
         return Pose(r, self._ref[1].position_m + d)
+
+    def rotated_since(self, t0_s: float, t1_s: float, r0_world_from_cam: np.ndarray) -> np.ndarray:
+        """The camera attitude at t1 from the one at t0 and the telemetry (gimbal) rotations at both:
+        R1 = R_tel(t1) R_tel(t0)^T R0, i.e. the vision attitude keeps its offset from the telemetry's
+        in the camera frame (a mounting error) and follows the gimbal and yaw moves. R0 itself when
+        the telemetry has no camera attitude. (The row check seeds right after its gimbal sweep: the
+        attitude of its frame A no longer held.)"""
+        r0 = np.asarray(r0_world_from_cam, float)
+        if self.tel_history is None or self.localizer is None:
+            return r0
+        a, b = self.tel_history.at(t0_s), self.tel_history.at(t1_s)
+        if a is None or b is None:
+            return r0
+        ra, rb = self.localizer.telemetry_to_model(a)[2], self.localizer.telemetry_to_model(b)[2]
+        if ra is None or rb is None:
+            return r0
+        return rb @ ra.T @ r0
 
     def _reacquire_at_anchors(self, t_s: float, note: str) -> str:
         """After the anchor: when the association has had no ids for `reacquire_s`, let a fresh
@@ -419,11 +559,52 @@ class FramePipeline:
         if len(self._recent_dt_s) >= 3:
             self._frame_dt_s = float(np.median(self._recent_dt_s))
 
-    def _moved_since(self, t0_s: float, t1_s: float) -> np.ndarray | None:
-        """ENU displacement of the vehicle from t0 to t1 integrated from the telemetry velocity [m]."""
+    def moved_since(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """ENU displacement of the vehicle from t0 to t1 [m]: the telemetry velocity integral, or the
+        reported positions where `dead_reckoning_source` found them closer to the vision motion
+        (`dead_reckoning_displacement` keeps the velocity across a GNSS jump)."""
         if self.tel_history is None:
             return None
-        return self.tel_history.displacement_enu_m(t0_s, t1_s)
+        d_vel = self.tel_history.displacement_enu_m(t0_s, t1_s)
+        if d_vel is None:
+            return None
+        source = self.dead_reckoning_source()
+        if source == "velocity":
+            return d_vel
+        d_pos = self.tel_history.gnss_displacement_enu_m(t0_s, t1_s, self.plant.frame.to_enu)
+        d, _ = dead_reckoning_displacement(d_pos, d_vel, self.dr_jump_m, self.dr_velocity_tol)
+        return d
+
+    def dead_reckoning_source(self) -> str:
+        """"velocity" or "gnss": which telemetry displacement followed the accepted vision poses of
+        this row better over `dr_baseline_s` (decided again when a vision pose was added)."""
+        if not self._vision_track or self.tel_history is None:
+            return "velocity"
+        newest = self._vision_track[-1][0]
+        if self._dr_source is not None and self._dr_source[0] == newest:
+            return self._dr_source[1]
+        track = list(self._vision_track)
+        times = np.array([t for t, _ in track])
+        vis, vel, pos = [], [], []
+        for i in range(len(track) - 1, 0, -1):  # the newest pairs first, at most 6
+            k = int(np.searchsorted(times, times[i] - self.dr_baseline_s, side="right")) - 1
+            if k < 0:
+                break
+            if times[i] - times[k] > 2.0 * self.dr_baseline_s:
+                continue
+            dv = self.tel_history.displacement_enu_m(times[k], times[i])
+            dp = self.tel_history.gnss_displacement_enu_m(times[k], times[i], self.plant.frame.to_enu)
+            if dv is None or dp is None:
+                continue
+            vis.append(track[i][1] - track[k][1])
+            vel.append(dv)
+            pos.append(dp)
+            if len(vis) >= 6:
+                break
+        source = dead_reckoning_source(np.array(vis).reshape(-1, 3), np.array(vel).reshape(-1, 3),
+                                       np.array(pos).reshape(-1, 3))
+        self._dr_source = (newest, source)
+        return source
 
     def thermal_pose(self, pose: Pose, frame) -> Pose | None:
         """The RGB pose at the thermal frame's trigger (``thermal_t_s - rig.time_offset_s``): the frame's
@@ -434,7 +615,10 @@ class FramePipeline:
         dt = t_th - self.thermal.rig.time_offset_s - frame.t_s
         if abs(dt) <= self.thermal_sync_tol_s:
             return pose
-        d = self._moved_since(min(frame.t_s, frame.t_s + dt), max(frame.t_s, frame.t_s + dt))
+        # tens of ms between the triggers: the velocity integral (no source decision on every frame:
+        # `dead_reckoning_source` costs ~20 ms when a vision pose was added)
+        d = self.tel_history.displacement_enu_m(min(frame.t_s, frame.t_s + dt), max(frame.t_s, frame.t_s + dt)) \
+            if self.tel_history is not None else None
         if d is None:
             return None
         return Pose(pose.r_world_from_cam, pose.position_m + (d if dt > 0 else -d))
@@ -469,7 +653,7 @@ class FramePipeline:
         if gap_s > 0.0:
             self._note_frame_interval(gap_s)
         if self._anchored and self.associator.initialised and long_gap:
-            moved = self._moved_since(frame.t_s - gap_s, frame.t_s)
+            moved = self.moved_since(frame.t_s - gap_s, frame.t_s)
             if moved is None or float(np.linalg.norm(moved[:2])) > self.reanchor_move_cols * self._col_m:
                 # the LK tracks cannot bridge this (on the periodic rows they would carry the ids to the
                 # neighbouring columns): drop them and re-anchor below
@@ -478,36 +662,43 @@ class FramePipeline:
                         f"{'?' if moved is None else f'{np.linalg.norm(moved[:2]):.2f}'} m): tracks dropped")
         est = self.localizer.process(frame.index, frame.t_s, dets, tel, img)
         a = self.last_association
+        if a is not None and self.associator.initialised:
+            est, jump_note = self._repair_id_jump(frame.t_s, a, est)
+            if jump_note:
+                note = (note + "; " if note else "") + jump_note
         self._n_rejected = self._n_rejected + 1 if est.status == "rejected" else 0
         if a is not None and self.associator.initialised:
             self._anchored = True
             if est.status == "pnp" and est.pose is not None:
-                self._ref = (frame.t_s, est.pose)
+                # the accepted PnP pose itself (it fits this frame's detections), with its own rotation in
+                # the seeds: the filtered pose follows the telemetry velocity, 0.2-0.3 m off along the row
+                # when that overstates the motion (PX4 SITL under load, see dr_baseline_s)
+                self._ref = (frame.t_s, est.pose if est.pose_pnp is None else est.pose_pnp)
+                self._vision_track.append((frame.t_s, np.asarray(self._ref[1].position_m, float)))
             if self._n_rejected >= self.reanchor_rejected_n and self._ref is not None:
                 # the filter keeps rejecting what the association gives: check its ids against the
                 # dead-reckoned pose and replace them where they disagree
                 pose = self._dead_reckoned(frame.t_s, est.pose.r_world_from_cam if est.pose is not None else None)
                 if pose is not None:
                     assign = pose_assignment(self.associator, a, pose)
-                    cur = self.associator.track_k
-                    common = [t for t in assign if t in cur]
-                    wrong = sum(1 for t in common if cur[t] != assign[t])
-                    if common and wrong > 0.5 * len(common):
+                    common, wrong = id_disagreement(self.associator.track_k, assign)
+                    if common and wrong > 0.5 * common:
                         self.associator.track_k = dict(assign)
                         self.n_reanchors += 1
-                        note = (f"{self._n_rejected} PnP poses in a row rejected and {wrong}/{len(common)} ids "
+                        note = (f"{self._n_rejected} PnP poses in a row rejected and {wrong}/{common} ids "
                                 f"disagree with the dead-reckoned pose: ids replaced ({len(assign)} modules)")
                     self._n_rejected = 0
         elif a is not None and self._anchored and self.anchor_confirmed and est.pose is not None:
             # tracking lost after the anchor: ids from the model projected with the pose dead-reckoned
-            # from the last accepted vision pose (GNSS velocity; immune to GNSS position jumps)
-            dr = self._dead_reckoned(frame.t_s, est.pose.r_world_from_cam)
+            # from the last accepted vision pose (`_dead_reckoned`: moved_since, rotated_since)
+            dr = self._dead_reckoned(frame.t_s)
             pose, how = (dr, "dead-reckoned") if dr is not None else (est.pose, "filter")
+            src = f", {self.dead_reckoning_source()} displacement" if dr is not None else ""
             n = seed_association_from_pose(self.associator, a, pose)
             if n:
                 self._seeded_t_s = frame.t_s
                 self.n_reanchors += 1
-                note = (note + "; " if note else "") + f"association re-anchored from the {how} pose ({n} modules)"
+                note = (note + "; " if note else "") + f"association re-anchored from the {how} pose ({n} modules{src})"
         note = self._reacquire_at_anchors(frame.t_s, note)
         cam_vehicle = None
         if tel is not None:
@@ -571,6 +762,60 @@ class FramePipeline:
                            gaps=tuple((g.bench_a, g.bench_b) for g in a.anchors.gaps) if a is not None else ())
 
 
+def dead_reckoning_source(vision_m: np.ndarray, velocity_m: np.ndarray, gnss_m: np.ndarray,
+                          min_pairs: int = 3, min_velocity_error_m: float = 0.15, ratio: float = 0.5) -> str:
+    """Which telemetry displacement to dead-reckon with, judged on pairs of accepted vision poses:
+    "gnss" (the reported positions' difference) only when its median distance to the vision
+    displacement is below `ratio` x that of the velocity integral and the velocity's is above
+    `min_velocity_error_m`; else "velocity" (also with fewer than `min_pairs` pairs).
+
+    On a real vehicle and in the embedded simulator the velocity is the better one over seconds (the
+    GNSS error wanders, and jumps); a PX4 SITL starved of CPU reports velocities that its positions,
+    and the camera rendered from them, do not follow.
+
+    Parameters
+    ----------
+    vision_m, velocity_m, gnss_m : (n, 3) displacements over the same n time pairs [m]
+    """
+    vision_m, velocity_m, gnss_m = (np.asarray(a, float).reshape(-1, 3) for a in (vision_m, velocity_m, gnss_m))
+    if not len(vision_m) == len(velocity_m) == len(gnss_m):
+        raise ValueError(f"dead_reckoning_source: {len(vision_m)}, {len(velocity_m)}, {len(gnss_m)} pairs differ")
+    if len(vision_m) < min_pairs:
+        return "velocity"
+    e_vel = float(np.median(np.linalg.norm(velocity_m - vision_m, axis=1)))
+    e_pos = float(np.median(np.linalg.norm(gnss_m - vision_m, axis=1)))
+    return "gnss" if e_vel > min_velocity_error_m and e_pos < ratio * e_vel else "velocity"
+
+
+def dead_reckoning_displacement(d_gnss_m: np.ndarray | None, d_velocity_m: np.ndarray, jump_m: float = 0.5,
+                                velocity_tol: float = 0.5) -> tuple[np.ndarray, str]:
+    """The displacement over a gap where `dead_reckoning_source` chose the positions: their
+    difference, unless it disagrees with the velocity integral by more than ``jump_m + velocity_tol
+    * |d_velocity_m|`` (a GNSS jump or reset inside the gap: the velocity integral then). The bound is
+    relative so that the velocity scale error which made the positions the choice keeps them.
+
+    Parameters
+    ----------
+    d_gnss_m : (3,) displacement from the reported positions [m], or None (not available)
+    d_velocity_m : (3,) displacement integrated from the reported velocity [m]
+    jump_m : absolute part of the disagreement bound [m]
+    velocity_tol : relative part of the bound, a fraction of ``|d_velocity_m|`` [-]
+
+    Returns
+    -------
+    (displacement [m], "gnss" | "velocity")
+    """
+    d_vel = np.asarray(d_velocity_m, float).reshape(3)
+    if d_gnss_m is None:
+        return d_vel, "velocity"
+    d_pos = np.asarray(d_gnss_m, float).reshape(3)
+    if not np.isfinite(d_pos).all():
+        return d_vel, "velocity"
+    if float(np.linalg.norm(d_pos - d_vel)) > jump_m + velocity_tol * float(np.linalg.norm(d_vel)):
+        return d_vel, "velocity"
+    return d_pos, "gnss"
+
+
 def offset_plausible(offset_m: np.ndarray, gnss_jump_m: np.ndarray, max_offset_m: float) -> bool:
     """Is a vision pose plausible against GNSS: the implied model-vs-GNSS offset (vision position
     minus GNSS camera position, ENU) within `max_offset_m`, either as measured or after allowing for
@@ -629,6 +874,23 @@ def _projected_row(associator: Associator, pose: Pose):
     if ok.sum() < 2 or not steps:
         return None
     return cells, uv, ok, float(np.median(steps))
+
+
+def id_disagreement(track_k: dict, assign: dict) -> tuple[int, int]:
+    """(tracks in both, tracks whose id differs) between the associator's track -> id map and an
+    assignment from a pose (`pose_assignment`)."""
+    common = [t for t in assign if t in track_k]
+    return len(common), sum(1 for t in common if track_k[t] != assign[t])
+
+
+def aim_point_m(pose: Pose, z_m: float) -> np.ndarray:
+    """Where the optical axis of `pose` meets the horizontal plane at height `z_m` (plant frame) [m];
+    the point 100 m along the axis when it does not point down at that plane."""
+    p = np.asarray(pose.position_m, float)
+    d = np.asarray(pose.r_world_from_cam, float)[:, 2]
+    if d[2] > -1e-3 or p[2] <= z_m:
+        return p + 100.0 * d
+    return p + d * ((z_m - p[2]) / d[2])
 
 
 def pose_assignment(associator: Associator, association, pose: Pose, max_frac: float = 0.3,
@@ -715,15 +977,19 @@ class AnchorConfirmation:
     detector misses the end column.
     """
 
-    def __init__(self, frames_needed: int, window: int | None = None) -> None:
+    def __init__(self, frames_needed: int, window: int | None = None,
+                 accept: Callable[[FrameResult], bool] | None = None) -> None:
         self.frames_needed = int(frames_needed)
         self.window = int(window or 2 * frames_needed)
         self._recent: list[bool] = []
         self.n_seen = 0
+        # whether a frame's pose agrees with GNSS well enough (default: `plausible`; wider when a
+        # row check follows and decides the row, `MissionController._anchor_accept`)
+        self._accept = accept or (lambda r: bool(r.plausible))
 
     def update(self, r: FrameResult) -> bool:
         self.n_seen += 1
-        ok = bool(r.bench_end and r.estimate.status == "pnp" and r.plausible)
+        ok = bool(r.bench_end and r.estimate.status == "pnp" and self._accept(r))
         self._recent = (self._recent + [ok])[-self.window:]
         return self.confirmed
 

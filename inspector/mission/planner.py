@@ -91,6 +91,8 @@ class PlannerParams:
     max_height_m : max camera height above take-off (home) [m]
     bench_fill_max : max fraction of the image height the bench's slope may fill [-]
     shadow_clearance_m : the drone's shadow must land this far off a bench's edges [m]
+    return_clearance_m : the return (and a transit flown as a straight line) stays at least this far
+        above the plant's highest module corner (`clear_height_m`) [m]
     comfort_margin_deg : margins closer than this to their limit are penalised in the choice [deg]
     theta_step_deg : sampling of candidate view elevations [deg]
     window_step_s : sampling of the day when computing inspection windows [s]
@@ -115,6 +117,7 @@ class PlannerParams:
     bench_fill_max: float = 0.5
     transit_speed_m_s: float = 5.0
     shadow_clearance_m: float = 1.0
+    return_clearance_m: float = 4.0
     comfort_margin_deg: float = 3.0
     theta_step_deg: float = 1.0
     window_step_s: float = 600.0
@@ -130,7 +133,8 @@ class PlannerParams:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise bad(name, "must be a number > 0")
         for name in ("glare_margin_deg", "shadow_margin_deg", "min_height_m", "min_irradiance_w_m2",
-                     "shadow_clearance_m", "comfort_margin_deg", "geofence_radius_m", "standoff_m"):
+                     "shadow_clearance_m", "comfort_margin_deg", "geofence_radius_m", "standoff_m",
+                     "return_clearance_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise bad(name, "must be a number >= 0")
@@ -787,9 +791,37 @@ def _vec(v) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
-def transit_legs(rows: Sequence[RowPlan], home_m, speed_m_s: float) -> list[TransitLeg]:
+def clear_height_m(plant: Plant, clearance_m: float) -> float:
+    """The height above which a flight is clear of the plant: its highest module corner +
+    `clearance_m` (plant frame z) [m]."""
+    return float(np.asarray(plant.corners_m)[..., 2].max()) + float(clearance_m)
+
+
+def straight_transit_clear(a_m, b_m, clear_z_m: float) -> bool:
+    """Whether the straight line a -> b may be flown as it is (instead of climbing first): the
+    height varies linearly along it, so it stays above `clear_z_m` when both ends do."""
+    return min(float(np.asarray(a_m, float)[2]), float(np.asarray(b_m, float)[2])) >= clear_z_m
+
+
+def return_points_m(end_m, home_m, clear_z_m: float = -math.inf) -> list[np.ndarray]:
+    """The return from the mission's last point: level at max(its height, `clear_z_m`) to above home
+    (climbing first where the last point is lower), then down to home [m].
+
+    The same rule for every mission: a row ends at its pass height, a re-inspection at its last
+    close-up (4-7 m above the modules); either returns at that height when it clears the plant,
+    instead of climbing to an RTL height first. The autopilot's RTL stays the failsafe.
+    """
+    e = np.asarray(end_m, float).reshape(3)
+    home = np.asarray(home_m, float).reshape(3)
+    z = max(float(e[2]), float(clear_z_m))
+    pts = [e] + ([np.array([e[0], e[1], z])] if z > e[2] else [])
+    return pts + [np.array([home[0], home[1], z]), home.copy()]
+
+
+def transit_legs(rows: Sequence[RowPlan], home_m, speed_m_s: float, clear_z_m: float = -math.inf) -> list[TransitLeg]:
     """The legs between the inspected rows: take-off climb to the first anchor view point,
-    row end -> next anchor, and the return (level flight to above home, then descent)."""
+    row end -> next anchor, and the return (`return_points_m`: level flight at the end's height,
+    at least `clear_z_m`, to above home, then descent)."""
     home = np.asarray(home_m, float)
     legs: list[TransitLeg] = []
 
@@ -804,8 +836,7 @@ def transit_legs(rows: Sequence[RowPlan], home_m, speed_m_s: float) -> list[Tran
     legs.append(leg("takeoff", [home, [home[0], home[1], s0[2]], s0], rows[0].row))
     for a, b in zip(rows[:-1], rows[1:]):
         legs.append(leg("row", [a.end_m, b.anchor_view_m], b.row))
-    e = np.asarray(rows[-1].end_m)
-    legs.append(leg("return", [e, [home[0], home[1], e[2]], home], None))
+    legs.append(leg("return", return_points_m(rows[-1].end_m, home, clear_z_m), None))
     return legs
 
 
@@ -963,7 +994,8 @@ class Planner:
             t += rp.duration_s
             prev = rp
 
-        legs = transit_legs(rows_out, self.home_m, self.params.transit_speed_m_s)
+        legs = transit_legs(rows_out, self.home_m, self.params.transit_speed_m_s,
+                            clear_height_m(self.plant, self.params.return_clearance_m))
         insp = float(sum(r.length_m for r in rows_out))
         trans = float(sum(leg.distance_m for leg in legs))
         dur = float(sum(r.duration_s for r in rows_out) + sum(leg.duration_s for leg in legs))

@@ -4,7 +4,8 @@
 `execute` when the run has a `ReinspectionPlan`; the controller's `_fly_row` then hands every
 `RowPlan` of the plan (one per segment, same index and flight order) to `fly_row`:
 
-1. GNSS transit to the segment's anchor view point (climb first, as for a row);
+1. GNSS transit to the segment's anchor view point (as for a row: climb first unless the straight
+   line stays clear of the plant, `MissionController.climb_first`);
 2. association started with the planner's anchor (`segment_association_params`: init "gap" for a
    bench gap, "end" for a bench end) and the anchor confirmed visually (`SegmentAnchorConfirmation`:
    the labelled gap ``(bench_a, bench_b) == segment.anchor_benches`` -- or the bench end -- with an
@@ -38,6 +39,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from inspector.camera import project_points
@@ -62,13 +64,14 @@ class SegmentAnchorConfirmation(AnchorConfirmation):
 
     For a "bench_gap" segment a frame counts when the association reports the labelled gap with
     ``(bench_a, bench_b) == anchor_benches`` (`FrameResult.gaps`), the localizer accepted a PnP
-    pose and it agrees with GNSS (`plausible`); for a "bench_end" segment the bench end, as
-    `AnchorConfirmation`.
+    pose and it agrees with GNSS (`plausible`, or `accept` when given: the controller's
+    `_anchor_accept`, which also counts poses beyond the GNSS + model budget when the row check
+    follows); for a "bench_end" segment the bench end, as `AnchorConfirmation`.
     """
 
     def __init__(self, frames_needed: int, anchor_type: str, anchor_benches: tuple[int, int],
-                 window: int | None = None) -> None:
-        super().__init__(frames_needed, window)
+                 window: int | None = None, accept=None) -> None:
+        super().__init__(frames_needed, window, accept)
         if anchor_type not in ("bench_gap", "bench_end"):
             raise InspectorError(f"segment anchor_type {anchor_type!r} is not 'bench_gap' or 'bench_end'")
         self.anchor_type = anchor_type
@@ -79,7 +82,7 @@ class SegmentAnchorConfirmation(AnchorConfirmation):
             return super().update(r)
         self.n_seen += 1
         seen = any((a, b) == self.anchor_benches for a, b in r.gaps)
-        ok = bool(seen and r.estimate.status == "pnp" and r.plausible)
+        ok = bool(seen and r.estimate.status == "pnp" and self._accept(r))
         self._recent = (self._recent + [ok])[-self.window:]
         return self.confirmed
 
@@ -290,7 +293,7 @@ class ReinspectionFlight:
         anchor = np.asarray(rp.anchor_view_m, float)
         await self._attitude(ctl, rp.yaw_deg, rp.gimbal_pitch_deg)
         cur = ctl.cam_vehicle_now() + ctl.offset_now()
-        if anchor[2] > cur[2] + 0.5:
+        if ctl.climb_first(cur, anchor):
             if not await ctl._goto(np.array([cur[0], cur[1], anchor[2]]), ctl.cfg.planner.transit_speed_m_s,
                                    "climb to transit height"):
                 return False
@@ -304,9 +307,12 @@ class ReinspectionFlight:
                 else f"bench end of bench {seg.anchor_benches[0]}")
         ctl.set_phase(f"anchor segment {seg.index + 1}")
         ctl.monitor.set_vision_required(False)
-        conf = SegmentAnchorConfirmation(ctl.p.anchor_frames, seg.anchor_type, seg.anchor_benches)
+        # poses beyond the budget count when the row check follows: PPA2 seed 2 labelled the right row at
+        # 6.1-6.2 m (budget 6 m) and searched along the row for 8 s (4.8 m) until an association took row 0
+        conf = SegmentAnchorConfirmation(ctl.p.anchor_frames, seg.anchor_type, seg.anchor_benches,
+                                         accept=ctl._anchor_accept(rp))
         if not await ctl._confirm_anchor(rp, anchor, conf, ap.init, f"segment {seg.index + 1}: {what}",
-                                         f"segment {seg.index + 1}: {what} of row {rp.row}"):
+                                         f"segment {seg.index + 1}: {what} of row {rp.row}", hold_arrival=True):
             return False
         self._anchor_offset = ctl.offset_now().copy()
         self.anchors.append({"segment": seg.index, "row": seg.row, "anchor_type": seg.anchor_type,
@@ -314,16 +320,24 @@ class ReinspectionFlight:
         ctl.event(f"segment {seg.index + 1} anchor confirmed: {seg.anchor_type} {seg.anchor_benches[0]}/"
                   f"{seg.anchor_benches[1]} of row {rp.row} in {conf.count} frames (init {ap.init}), vision offset "
                   f"{np.round(ctl.offset_now(), 2).tolist()} m")
-        if not await ctl._settle_at(anchor):
-            return False
+        # the row check first, from where the anchor was confirmed, then one settle with the checked
+        # offset: settling first flew to the neighbouring row's view point and back whenever the
+        # labelling was one row off (PPA2 seed 2: every flight, 5.8-6.0 m out and 7.5-7.8 m on)
         if ctl._row_check is not None and not await self._row_check(ctl, rp, seg):
             return False
-        self._anchor_offset = ctl.offset_now().copy()
-        # 3. the legs
         legs = segment_legs(seg, self.rplan.closeups)
         wps = seg.waypoints
         kinds = [(a.kind, b.kind) for a, b in zip(wps[:-1], wps[1:])
                  if np.linalg.norm(np.subtract(b.position_m, a.position_m)) > 1e-6]
+        # the first dive straight from the anchor (`ReinspectionParams.dive_from_anchor`): it leaves from
+        # where the anchor was confirmed and checked (held there, the gap in view), not from the anchor
+        # view point: settling there first flew the offset's correction and then the dive (PPA2 seed 2:
+        # 4.2 m and 2.0 m of settles at the two anchors)
+        direct = bool(kinds) and kinds[0] == ("anchor", "closeup")
+        if not direct and not await ctl._settle_at(anchor, ctl.p.settle_speed_m_s):
+            return False
+        self._anchor_offset = ctl.offset_now().copy()
+        # 3. the legs
         ki = 0
         for leg in legs:
             if sh.abort is not None:
@@ -340,7 +354,7 @@ class ReinspectionFlight:
                     return False
             else:
                 if ctl.pipeline.frame_hook is None:
-                    start = await self._settle_before_dive(ctl, rp, leg)
+                    start = await self._settle_before_dive(ctl, rp, leg, here=direct and ki == 1)
                     moved = float(np.linalg.norm(ctl.offset_now() - self._anchor_offset))
                     if moved > 1.0:  # a pass association gone wrong shows as a jump of the offset
                         ctl.event(f"dive: the vision offset moved {moved:.2f} m since the anchor confirmation: the "
@@ -362,24 +376,24 @@ class ReinspectionFlight:
     async def _row_check(self, ctl, rp, seg: SegmentPlan) -> bool:
         """Which row the segment's anchor association labelled: the controller's `AnchorRowCheck`
         (`ControllerParams.row_check_*`, the same step as at a row's anchor in the main mission), at rest
-        on the anchor view point. With a correction the drone settles again on the anchor view point
-        with the new offset. False only when the mission was aborted meanwhile."""
+        where the anchor was confirmed (``stay``: not on the anchor view point of the unchecked offset).
+        The caller then settles on the anchor view point with the checked offset. False only when the
+        mission was aborted meanwhile."""
         rec = {"segment": seg.index}
         self.row_checks.append(rec)
-        if not await ctl._row_check.run(ctl, rp, f"segment {seg.index + 1} row check", rec):
-            return False
-        if rec["shift"]:  # the anchor view point, with the corrected offset
-            return await ctl._settle_at(np.asarray(rp.anchor_view_m, float))
-        return True
+        return await ctl._row_check.run(ctl, rp, f"segment {seg.index + 1} row check", rec, stay=True)
 
-    async def _settle_before_dive(self, ctl, rp, leg: RowTrack, frames: int = 2, timeout_s: float = 6.0):
-        """Stop on the pass point and wait for `frames` accepted, plausible PnP poses taken at rest
-        (bounded): the dive's odometry starts from the last of them. Measured in the flight test: the
-        last PnP pose taken while moving along the pass was 0.3-0.5 m off along the row (up to half
-        a module pitch at the close-up), at rest a few centimetres."""
+    async def _settle_before_dive(self, ctl, rp, leg: RowTrack, frames: int = 2, timeout_s: float = 6.0,
+                                  here: bool = False):
+        """Stop on the pass point (`here`: where the vehicle is, the anchor's dive) and wait for `frames`
+        accepted, plausible PnP poses taken at rest (bounded): the dive's odometry starts from the last of
+        them. Measured in the flight test: the last PnP pose taken while moving along the pass was 0.3-0.5 m
+        off along the row (up to half a module pitch at the close-up), at rest a few centimetres."""
         sh = ctl.sh
         ctl.set_phase(f"row {rp.row} pass settle")
-        sh.target_model_m = np.asarray(leg.start_m, float)
+        cam_v = ctl.cam_vehicle_now()
+        sh.target_model_m = (np.asarray(cam_v, float) + ctl.offset_now() if here and cam_v is not None
+                             else np.asarray(leg.start_m, float))
         t0 = time.monotonic()
         last = sh.last_result.frame if sh.last_result is not None else -1
         n = 0
@@ -420,7 +434,7 @@ class ReinspectionFlight:
         sh = ctl.sh
         await self._attitude(ctl, leg.yaw_deg, leg.gimbal_pitch_deg)
         ctl.set_phase("inspect")
-        speed = min(leg.speed_m_s, ctl.cfg.planner.max_move_per_frame_m * max(sh.proc_fps, 0.5))
+        speed = ctl.paced_speed_m_s(leg.speed_m_s)
         ok = await ctl._follow_track(leg, speed, f"pass leg of row {rp.row}")
         sh.target_model_m = np.asarray(leg.end_m, float)
         ctl._limiter.reset(ctl._limiter._last)
@@ -501,7 +515,12 @@ class ReinspectionFlight:
 
 def closeup_truth(run_dir: Path, match_px: float = 20.0) -> dict[str, bool]:
     """Sim only: per close-up (closeups.csv, saved ones) whether the detection its patch was cut from
-    is the image of that very module (nearest truth quad centre within `match_px`, as `truth_check`)."""
+    is the image of that very module: the nearest true module centre is that module's, and the
+    detection's centre lies within `match_px` of it (as `truth_check`) or inside its true outline.
+
+    The outline, because a close-up module is ~20x the size of a pass module (470 px tall at 6 m on
+    PPA2 against ~25 px): a detection missing a tenth of it (431 of 470 px) has its centre 20 px
+    off, which the pass frames' 20 px rule alone counted as another module."""
     run_dir = Path(run_dir)
     vis_path = run_dir / "flight" / "truth" / "visible.csv"
     cu = run_dir / "closeups.csv"
@@ -516,7 +535,7 @@ def closeup_truth(run_dir: Path, match_px: float = 20.0) -> dict[str, bool]:
             f = int(r["frame"])
             if f in frames:
                 c = np.array([float(r[k]) for k in ("u0", "v0", "u1", "v1", "u2", "v2", "u3", "v3")]).reshape(4, 2)
-                vis.setdefault(f, {})[r["module_id"]] = c.mean(axis=0)
+                vis.setdefault(f, {})[r["module_id"]] = c
     out = {mid: False for _, mid in want}
     with open(run_dir / "detections.jsonl") as fh:
         for line in fh:
@@ -525,25 +544,76 @@ def closeup_truth(run_dir: Path, match_px: float = 20.0) -> dict[str, bool]:
             if f not in frames or not vis.get(f):
                 continue
             ids = list(vis[f])
-            cs = np.array([vis[f][i] for i in ids])
+            quads = [vis[f][i] for i in ids]
+            cs = np.array([q.mean(axis=0) for q in quads])
             for m in d["modules"]:
                 if (f, m.get("module_id")) not in want:
                     continue
-                dist = np.linalg.norm(cs - np.asarray(m["corners_px"], float).mean(axis=0), axis=1)
+                c = np.asarray(m["corners_px"], float).mean(axis=0)
+                dist = np.linalg.norm(cs - c, axis=1)
                 k = int(np.argmin(dist))
-                out[m["module_id"]] = bool(dist[k] <= match_px and ids[k] == m["module_id"])
+                inside = cv2.pointPolygonTest(quads[k].astype(np.float32).reshape(-1, 1, 2),
+                                              (float(c[0]), float(c[1])), False) >= 0
+                out[m["module_id"]] = bool(ids[k] == m["module_id"] and (dist[k] <= match_px or inside))
     return out
 
 
-def flown_distance_m(run_dir: Path) -> float:
-    """Length of the flown path: the run's telemetry.csv velocities integrated (trapezoid; the
-    GNSS positions' noise would add to a position sum) [m]."""
+def _flown_steps(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The flown path between consecutive telemetry.csv samples (finite rows only): each step's
+    mid time [s] and length [m], the speed integrated by the trapezoid rule (the GNSS positions'
+    noise would add to a position sum)."""
     with open(Path(run_dir) / "telemetry.csv") as fh:
         rows = list(csv.DictReader(fh))
-    if len(rows) < 2:
-        return 0.0
     t = np.array([float(r["t_s"]) for r in rows])
-    v = np.array([[float(r["vn_m_s"]), float(r["ve_m_s"]), float(r["vd_m_s"])] for r in rows])
+    v = np.array([[float(r["vn_m_s"]), float(r["ve_m_s"]), float(r["vd_m_s"])] for r in rows]).reshape(-1, 3)
     ok = np.isfinite(t) & np.isfinite(v).all(axis=1)
     t, sp = t[ok], np.linalg.norm(v[ok], axis=1)
-    return float((0.5 * (sp[1:] + sp[:-1]) * np.diff(t)).sum())
+    return 0.5 * (t[1:] + t[:-1]), 0.5 * (sp[1:] + sp[:-1]) * np.diff(t)
+
+
+def flown_distance_m(run_dir: Path) -> float:
+    """Length of the flown path: the run's telemetry.csv velocities integrated (`_flown_steps`) [m]."""
+    return float(_flown_steps(run_dir)[1].sum())
+
+
+FLIGHT_PHASES = ("takeoff", "transit", "anchor", "closed_loop", "return")
+
+
+def flight_phase(state: str) -> str | None:
+    """The distance group of a controller state (events.log ``state -> ...``): "takeoff", "transit"
+    (GNSS transits to the anchors), "anchor" (confirmation, row check, settling on the anchor view
+    point), "closed_loop" (pass, dives, close-ups, row ends), "return" (the return home and the landing);
+    None before the take-off."""
+    if state == "preflight":
+        return None
+    if state == "takeoff":
+        return "takeoff"
+    if state.startswith(("transit home", "return", "landing")):
+        return "return"
+    if state.startswith("transit"):
+        return "transit"
+    if state.startswith("anchor"):
+        return "anchor"
+    return "closed_loop"
+
+
+def flown_by_phase_m(run_dir: Path) -> dict[str, float]:
+    """The flown distance (`flown_distance_m`) split by `flight_phase` of the controller state at each
+    telemetry sample (events.log and telemetry.csv share the run's clock) [m]."""
+    starts, phases = [], []
+    with open(Path(run_dir) / "events.log") as fh:
+        for line in fh:
+            head, sep, state = line.partition(" state -> ")
+            if sep and "t=" in head:
+                starts.append(float(head.split("t=")[1]))
+                phases.append(flight_phase(state.strip()))
+    tm, d = _flown_steps(run_dir)
+    out = {k: 0.0 for k in FLIGHT_PHASES}
+    if not len(d) or not starts:
+        return out
+    k = np.searchsorted(np.asarray(starts), tm, side="right") - 1
+    for i, dist in zip(k, d):
+        ph = phases[i] if i >= 0 else None
+        if ph is not None:
+            out[ph] += float(dist)
+    return {key: round(v, 1) for key, v in out.items()}

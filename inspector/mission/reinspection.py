@@ -58,7 +58,9 @@ from inspector.mission.planner import (
     Planner,
     PlannerParams,
     RowPlan,
+    clear_height_m,
     evaluate_viewpoint,
+    straight_transit_clear,
     transit_legs,
 )
 from inspector.mission.plan_io import jsonable, tuple3
@@ -277,6 +279,10 @@ class ReinspectionParams:
         mission's standoff [m]
     cover : "targets" (a segment ends at its last close-up) or "benches" (it runs on to the far
         bench boundary, refreshing the whole benches at the pass standoff)
+    dive_from_anchor : the segment's first dive leaves from the anchor view point straight to its
+        first close-up (no pass leg to the first target's column) where that line stays above the
+        plant's clear height (`straight_transit_clear`); the dive's odometry starts at rest on the
+        anchor, after the row check (docs/reinspection.md, "Flown against flown")
     view_step_deg : sampling of the close-up view direction (angle from the normal) [deg]
     azimuth_step_deg : sampling of the direction around the normal [deg]
     pass_pull : weight of the angle to the row pass direction in the close-up choice [-]
@@ -292,6 +298,7 @@ class ReinspectionParams:
     dive_merge_m: float = 30.0
     pass_standoff_m: float = 15.0
     cover: str = "targets"
+    dive_from_anchor: bool = True
     view_step_deg: float = 2.5
     azimuth_step_deg: float = 15.0
     pass_pull: float = 0.3
@@ -302,6 +309,8 @@ class ReinspectionParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise PlanningError(f"reinspection.{name} = {v!r} must be a number > 0")
+        if not isinstance(self.dive_from_anchor, bool):
+            raise PlanningError(f"reinspection.dive_from_anchor = {self.dive_from_anchor!r} must be true or false")
         for name in ("min_hold_s", "dive_merge_m", "pass_pull"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -767,6 +776,7 @@ class ReinspectionPlanner:
         t = 0.0
         pos = home.copy()
         first_leg = True
+        clear_z = clear_height_m(plant, p.return_clearance_m)
         for si, (k, direction) in enumerate(seq):
             r, run = seg_defs[k]
             line = lines[r]
@@ -816,6 +826,12 @@ class ReinspectionPlanner:
                     if vp is None:
                         refusals.append(CloseupRefusal(m.id, str(chk)))
                         continue
+                    if rp.dive_from_anchor and len(wps) == 2 and wps[1].kind == "pass" and \
+                            straight_transit_clear(start, vp, clear_z):
+                        # the first close-up straight from the anchor: no pass leg to its column
+                        t -= abs(s_in - s_a) / base_rp.speed_m_s
+                        wps.pop()
+                        cur = start
                     leg = float(np.linalg.norm(vp - cur))
                     t += leg / rp.closeup_speed_m_s
                     cyaw, cpitch = yaw_pitch_deg(plant.centers_m[plant.index(m.id)] - vp)
@@ -853,7 +869,7 @@ class ReinspectionPlanner:
             row_plans.append(self._segment_row_plan(base_rp, seg, run, direction))
             pos = end
 
-        legs = transit_legs(row_plans, home, p.transit_speed_m_s)
+        legs = transit_legs(row_plans, home, p.transit_speed_m_s, clear_z)
         insp = float(sum(s.length_m for s in segments))
         trans = float(sum(leg.distance_m for leg in legs))
         dur = float(sum(s.duration_s for s in segments) + sum(leg.duration_s for leg in legs))

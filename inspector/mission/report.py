@@ -140,9 +140,70 @@ def write_report(run_dir: Path, summary: dict, result, plan, plant, coverage_doc
         lines += [f"| {r['rank']} | {r['module_id']} | {r['max_c']:.2f} | {r['delta_max_k']:+.2f} |"
                   for r in summary["thermal_top5"]]
         lines += [""]
+    if "reinspection" in summary:
+        lines += reinspection_lines(summary["reinspection"])
     lines += [png, "", "## Events", "", "```"]
     lines += list(result.events) + ["```", ""]
     (run_dir / "report.md").write_text("\n".join(lines))
+
+
+REINSPECTION_HEADING = "## Re-inspection"
+
+
+def reinspection_lines(ri: dict) -> list[str]:
+    """The report's re-inspection section from the summary's ``reinspection`` fields: segments and
+    their anchors, the close-ups (with the sim truth's verification when present) and the distances:
+    planned, flown (telemetry) and the full-row mission's, planned and, when given, flown."""
+    def m(v):
+        return "-" if v is None else f"{v:.1f} m"
+
+    def num(v, digits):  # a close-up without a patch has no GSD (nan)
+        return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+    def ratio(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = [REINSPECTION_HEADING, "",
+             f"Targets: {ri.get('targets', '-')}, close-ups saved: **{ri.get('closeups_saved', '-')} / "
+             f"{ri.get('closeups_planned', '-')}**"
+             + (f", verified by the truth: **{ri['closeups_verified']}**" if "closeups_verified" in ri else ""), "",
+             "| segment | row | benches | anchor |", "|---|---|---|---|"]
+    for sg in ri.get("segments", []):
+        lines.append(f"| {sg['index'] + 1} | {sg['row']} | {', '.join(map(str, sg['benches']))} | "
+                     f"{sg['anchor_type']} {'/'.join(map(str, sg['anchor_benches']))} |")
+    if ri.get("closeups"):
+        lines += ["", "| module | state | saved | GSD [mm/px] | view [deg] | verified |", "|---|---|---|---|---|---|"]
+        for c in ri["closeups"]:
+            lines.append(f"| {c['module_id']} | {c['state']} | {c['saved']} | {num(c['gsd_mm_px'], 2)} | "
+                         f"{num(c['view_angle_deg'], 1)} | {c.get('verified', '-')} |")
+    lines += ["", "| distance | re-inspection | full-row mission | ratio |", "|---|---|---|---|",
+              f"| planned | {m(ri.get('plan_distance_m'))} | {m(ri.get('full_row_plan_distance_m'))} | "
+              f"{ratio(ri.get('plan_ratio'))} |",
+              f"| flown (telemetry) vs the full-row plan | {m(ri.get('flown_distance_m'))} | "
+              f"{m(ri.get('full_row_plan_distance_m'))} | {ratio(ri.get('flown_ratio_to_full_row_plan'))} |"]
+    if ri.get("full_row_flown_distance_m") is not None:
+        lines.append(f"| flown vs the flown full-row mission (`{ri.get('full_row_run', '-')}`) | "
+                     f"{m(ri.get('flown_distance_m'))} | {m(ri['full_row_flown_distance_m'])} | "
+                     f"{ratio(ri.get('flown_ratio_to_full_row_flown'))} |")
+    return lines + [""]
+
+
+def replace_reinspection_section(run_dir: Path, ri: dict) -> None:
+    """Rewrite report.md's re-inspection section with `ri` (the sim adds the truth and the distances
+    after the flight wrote the report); appended before the plot when the report has none."""
+    path = Path(run_dir) / "report.md"
+    text = path.read_text() if path.exists() else ""
+    lines = text.split("\n")
+    new = reinspection_lines(ri)
+    if REINSPECTION_HEADING in lines:
+        a = lines.index(REINSPECTION_HEADING)
+        b = next((i for i in range(a + 1, len(lines)) if lines[i].startswith("## ") or lines[i].startswith("![")
+                  or lines[i].startswith("(plot failed")), len(lines))
+        lines[a:b] = new
+    else:
+        at = next((i for i, ln in enumerate(lines) if ln.startswith("![") or ln == "## Events"), len(lines))
+        lines[at:at] = new
+    path.write_text("\n".join(lines))
 
 
 def _fmt(v, unit: str) -> str:

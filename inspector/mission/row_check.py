@@ -181,6 +181,15 @@ class RowCheck:
         return replace(h, n_predicted=h.n_predicted + counts[0], n_hit=h.n_hit + counts[1],
                        n_detected=h.n_detected + counts[2], n_explained=h.n_explained + counts[3])
 
+    def in_doubt(self, hyps: list[RowHypothesis]) -> bool:
+        """Another labelling scores above the association as it is, but not by enough for `decide`
+        to change it: more check frames could settle it either way."""
+        cur = next((h for h in hyps if h.shift == 0), None)
+        if cur is None:
+            return False
+        best = max(hyps, key=lambda h: h.score)
+        return best.shift != 0 and best.score > cur.score and self.decide(hyps) is cur
+
     def decide(self, hyps: list[RowHypothesis]) -> RowHypothesis | None:
         """The labelling to use: the best-scoring one when it beats the association as it is (shift 0)
         by `min_gain`, else shift 0 (None when shift 0 has no hypothesis)."""
@@ -257,12 +266,17 @@ class AnchorRowCheck:
     return_s : wait for the gimbal back at the pass pitch at most [s]
     reseed_s : wait for 2 accepted poses of the re-seeded association at most [s]
     pitch_tol_deg : a frame counts at a pitch when the gimbal telemetry is within this [deg]
+    widen_factor : when the first sweep leaves the row in doubt (`RowCheck.in_doubt`: another row
+        scores higher than the association's, but not by `min_gain` / `max_miss_ratio`), a second
+        sweep at the tilts times this (clamped to [-90, 0] deg) adds its frames before deciding; 1 =
+        never. Measured: the short-mission flight test (seed 2) kept the wrong row at -1: 0.785 /
+        0: 0.74 after 6 frames at [-70, -44] deg, where another flight had -1: 0.86 / 0: 0.73 [-]
     """
 
     def __init__(self, plant, tilts_deg: tuple[float, ...] = (-13.0, 13.0), frames: int = 3,
                  min_gain: float = 0.05, max_miss_ratio: float = 0.75, frame_a_s: float = 4.0,
                  tilt_s: float = 8.0, return_s: float = 10.0, reseed_s: float = 8.0,
-                 pitch_tol_deg: float = 1.0) -> None:
+                 pitch_tol_deg: float = 1.0, widen_factor: float = 2.0) -> None:
         tilts = tuple(float(t) for t in tilts_deg)
         if not tilts or any(abs(t) > 45.0 for t in tilts) or int(frames) < 1:
             raise InspectorError(f"AnchorRowCheck: tilts_deg {tilts_deg} must be non-empty, each within +-45 deg; "
@@ -276,21 +290,52 @@ class AnchorRowCheck:
         self.frame_a_s, self.tilt_s, self.return_s, self.reseed_s = (float(frame_a_s), float(tilt_s),
                                                                      float(return_s), float(reseed_s))
         self.pitch_tol_deg = float(pitch_tol_deg)
+        if widen_factor < 1.0:
+            raise InspectorError(f"AnchorRowCheck: widen_factor {widen_factor} must be >= 1 (1: no second sweep)")
+        self.widen_factor = float(widen_factor)
 
-    async def run(self, ctl, rp, what: str, rec: dict) -> bool:
+    def reach_m(self, row: int) -> float:
+        """How far a labelling one row off moves the implied vision offset: the largest horizontal
+        distance of a neighbouring row's bench centre from `row`'s axis (0 without neighbours) [m].
+
+        An anchor whose offset is beyond the GNSS + model budget but within budget + reach may be the
+        right row under a GNSS error larger than budgeted, or the wrong one under a smaller one; only
+        this check can tell, so the anchor confirmation lets such frames count when it follows."""
+        rows = self.plant.row_ids()
+        axis = np.asarray(self.plant.row_axis(row), float)[:2]
+        axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+        own = np.array([b.center_m for b in self.plant.benches(row)], float)[:, :2]
+        reach = 0.0
+        for n in (row - 1, row + 1):
+            if n not in rows:
+                continue
+            for c in (np.asarray(b.center_m, float)[:2] for b in self.plant.benches(n)):
+                d = c - own[np.argmin(np.linalg.norm(own - c, axis=1))]
+                reach = max(reach, float(np.linalg.norm(d - (d @ axis) * axis)))
+        return reach
+
+    async def run(self, ctl, rp, what: str, rec: dict, stay: bool = False) -> bool:
         """Check the row of `rp` (a `RowPlan`: row, yaw, gimbal pitch, anchor view point) from where the
         vehicle holds. `rec` gets the outcome: frames, scores per shift, shift applied, reason (why it
         was skipped), pitches [deg], duration_s [s]. Events are prefixed with `what`. False only when
-        the mission was aborted meanwhile."""
+        the mission was aborted meanwhile.
+
+        stay : hold the vehicle where it is during the tilts (its GNSS position: the offset is frozen
+            there) instead of the anchor view point under the unchecked offset. The re-inspection's
+            segments check from where the anchor was confirmed: a labelling one row off puts the
+            anchor view point one row pitch away (PPA2 seed 2: 5.7 m), and settling there before the
+            check meant flying there and back (docs/reinspection.md, "Row check before the settle").
+            It also holds there, in the checked offset's frame, while the re-seeded association gives
+            its first poses: the caller settles on the anchor view point or dives from there."""
         t_start = time.monotonic()
         rec.update({"frames": 0, "scores": {}, "shift": 0, "reason": "", "pitches_deg": [], "duration_s": 0.0})
         try:
-            return await self._run(ctl, rp, what, rec)
+            return await self._run(ctl, rp, what, rec, stay)
         finally:
             rec["duration_s"] = round(time.monotonic() - t_start, 2)
             ctl.pipeline.ids_provisional = False  # checked (or the check was skipped: nothing more to wait for)
 
-    async def _run(self, ctl, rp, what: str, rec: dict) -> bool:
+    async def _run(self, ctl, rp, what: str, rec: dict, stay: bool) -> bool:
         from inspector.mission.reinspect_flight import CloseupFrames
 
         sh, pipe = ctl.sh, ctl.pipeline
@@ -299,6 +344,20 @@ class AnchorRowCheck:
             ctl.event(f"{what}: skipped ({rec['reason']}); the row rests on GNSS", logging.WARNING)
             return True
         anchor = np.asarray(rp.anchor_view_m, float)
+
+        def here() -> np.ndarray:  # the vehicle's position in the model frame with the current offset
+            cam_v = ctl.cam_vehicle_now()
+            return anchor if cam_v is None else np.asarray(cam_v, float) + ctl.offset_now()
+
+        def hold_at(p: np.ndarray) -> np.ndarray:
+            # the setpoint jumps to the hold point: rate-limited from the anchor view point, it first ran
+            # towards the unchecked one (flight test: 3.2 m during a 1.9 s check)
+            sh.target_model_m = p
+            if stay and getattr(ctl, "_limiter", None) is not None:
+                ctl._limiter.reset(p)
+            return p
+
+        hold = hold_at(here() if stay else anchor)
         a = r = None
         t0 = time.monotonic()
         while time.monotonic() - t0 < self.frame_a_s:
@@ -319,34 +378,47 @@ class AnchorRowCheck:
             ctl.event(f"{what}: skipped ({rec['reason']})", logging.WARNING if not hyps else logging.INFO)
             return True
         hook = pipe.frame_hook = CloseupFrames(pipe, ctl.offset_now())
+        if stay:  # the offset is frozen from here on: this model point is a fixed GNSS point
+            hold = hold_at(here())
         n, last = 0, -1
-        pitches = [round(min(0.0, max(-90.0, rp.gimbal_pitch_deg + t)), 1) for t in self.tilts_deg]
-        rec["pitches_deg"] = pitches
+        sweeps = [self.tilts_deg]
+        if self.widen_factor > 1.0:  # only flown when the first sweep leaves the labelling in doubt
+            sweeps.append(tuple(t * self.widen_factor for t in self.tilts_deg))
+        pitches: list[float] = []
+        rec["pitches_deg"] = pitches  # filled as the sweeps are flown (an abort leaves those flown)
         try:
-            for pitch in pitches:
-                await set_attitude(ctl, rp.yaw_deg, pitch)
-                t0, n_here = time.monotonic(), 0
-                while time.monotonic() - t0 < self.tilt_s and n_here < self.frames:
-                    if sh.abort is not None:
-                        return False
-                    sh.target_model_m = anchor
-                    await asyncio.sleep(0.05)
-                    fr = hook.last
-                    if fr is None or fr[0] == last:
-                        continue
-                    last = fr[0]
-                    _, t_s, dets, tel = fr
-                    if tel is None or not abs(tel.gimbal_pitch_deg - pitch) <= self.pitch_tol_deg:
-                        continue  # the gimbal is still moving
-                    r_tel_b = pipe.localizer.telemetry_to_model(tel)[2]
-                    moved = ctl.tel_hist.displacement_enu_m(r.t_s, t_s)
-                    if r_tel_b is None or moved is None:
-                        continue
-                    centers = [d.center_px for d in dets.modules]
-                    hyps = [chk.scored(h, chk.score(chk.moved_pose(h, r_tel_a, r_tel_b, moved), centers))
-                            for h in hyps]
-                    n_here += 1
-                n += n_here
+            for k_sweep, tilts in enumerate(sweeps):
+                if k_sweep and not (n and chk.in_doubt(hyps)):
+                    break
+                if k_sweep:
+                    ctl.event(f"{what}: scores {', '.join(f'{h.shift:+d}: {h.score:.2f}' for h in hyps)} leave the "
+                              f"row in doubt: a wider tilt sweep", logging.INFO)
+                sweep = [round(min(0.0, max(-90.0, rp.gimbal_pitch_deg + t)), 1) for t in tilts]
+                pitches += sweep
+                for pitch in sweep:
+                    await set_attitude(ctl, rp.yaw_deg, pitch)
+                    t0, n_here = time.monotonic(), 0
+                    while time.monotonic() - t0 < self.tilt_s and n_here < self.frames:
+                        if sh.abort is not None:
+                            return False
+                        sh.target_model_m = hold
+                        await asyncio.sleep(0.05)
+                        fr = hook.last
+                        if fr is None or fr[0] == last:
+                            continue
+                        last = fr[0]
+                        _, t_s, dets, tel = fr
+                        if tel is None or not abs(tel.gimbal_pitch_deg - pitch) <= self.pitch_tol_deg:
+                            continue  # the gimbal is still moving
+                        r_tel_b = pipe.localizer.telemetry_to_model(tel)[2]
+                        moved = ctl.tel_hist.displacement_enu_m(r.t_s, t_s)
+                        if r_tel_b is None or moved is None:
+                            continue
+                        centers = [d.center_px for d in dets.modules]
+                        hyps = [chk.scored(h, chk.score(chk.moved_pose(h, r_tel_a, r_tel_b, moved), centers))
+                                for h in hyps]
+                        n_here += 1
+                    n += n_here
             await set_attitude(ctl, rp.yaw_deg, rp.gimbal_pitch_deg)
             t0 = time.monotonic()
             while time.monotonic() - t0 < self.return_s:  # back at the pass pitch before the association restarts
@@ -382,8 +454,12 @@ class AnchorRowCheck:
         if r.cam_vehicle_m is not None:
             off = best.position_held_m - np.asarray(r.cam_vehicle_m, float)
             ctl.offset.reset(off)
+            if stay:  # the setpoint starts from where the vehicle is in the corrected frame and holds there
+                hold = hold_at(here())
             need = float(np.linalg.norm(off)) + 1.5
-            if best.shift and need > ctl.p.max_offset_m:
+            # checked frames decided the row (either labelling): its offset is the plant's, whatever
+            # the budget said (the anchor may have been confirmed beyond it: `reach_m`)
+            if n and need > ctl.p.max_offset_m:
                 ctl.event(f"{what}: vision offset {np.round(off, 2).tolist()} m ({np.linalg.norm(off):.1f} m) is beyond "
                           f"the {ctl.p.max_offset_m:g} m GNSS + model budget; with the row checked, offsets up to "
                           f"{need:.1f} m are plausible from now on", logging.WARNING)
@@ -394,7 +470,7 @@ class AnchorRowCheck:
         while time.monotonic() - t0 < self.reseed_s and k < 2:
             if sh.abort is not None:
                 return False
-            sh.target_model_m = anchor
+            sh.target_model_m = hold if stay else anchor  # stay: the caller moves on from here (settle or dive)
             await asyncio.sleep(0.05)
             rr = sh.last_result
             if rr is None or rr.frame == last:

@@ -367,8 +367,10 @@ def gap_seen_across(s: Structure, gap: GapAnchor) -> bool:
     """True when every line of the gap's row group shows modules on both sides of the gap.
 
     A line where the pair itself was missed (a dropped detection) still counts when it has
-    modules before and after the gap span (column coordinates, `_col_span`); a line cut by the
-    image border before the gap does not: the gap is then not fully seen.
+    modules before and after the gap span (column coordinates, `_col_span`); a module cut by the
+    image border (`Structure.raw`, dropped by the structure's border filter) on the line within
+    one pitch of the span counts as well: the line is seen up to the gap and beyond it. A line
+    cut by the image border before the gap does not: the gap is then not fully seen.
     """
     gi = gap.row_group
     li0, a0, b0 = gap.pairs[0]
@@ -389,7 +391,24 @@ def gap_seen_across(s: Structure, gap: GapAnchor) -> bool:
             ctr = c.mean(axis=0)
             ts.append(float(ctr @ along - slant * (ctr @ nrm - ref_o)))
         ts = np.asarray(ts)
-        if not ((ts < t0).any() and (ts > t1).any()):
+        before, after = (ts < t0).any(), (ts > t1).any()
+        if not (before and after) and len(ts):
+            # border-cut modules on this line just beyond the span (centre within one pitch of it)
+            mem = np.array([s.detections[m].center_px for m in s.lines[li].members], float)
+            off = float(np.median(mem @ nrm))
+            h = float(np.median(s.extents_px[list(s.lines[li].members), 1]))
+            pitch = float(np.median(s.extents_px[list(s.lines[li].members), 0]))
+            for d in s.raw:
+                c = np.asarray(d.center_px, float)
+                if abs(float(c @ nrm) - off) > 0.5 * h:
+                    continue
+                dv = _down_vector(np.asarray(d.corners_px, float), along)
+                dn = float(dv @ nrm)
+                slant = float(dv @ along) / dn if abs(dn) > 1e-6 else 0.0
+                tc = float(c @ along - slant * (c @ nrm - ref_o))
+                before |= t0 - pitch < tc < t0
+                after |= t1 < tc < t1 + pitch
+        if not (before and after):
             return False
     return True
 

@@ -21,7 +21,8 @@ Per frame:
    identified detections wins (a wrong track cannot flip the line).
 5. Re-check at every confirmed gap: the modules either side must straddle a bench boundary of
    the model. If not, the shift to the nearest boundary is applied to every track when the
-   PnP reprojection residual confirms it (an off-by-one association is repaired).
+   PnP reprojection residual confirms it (an off-by-one association is repaired); where the
+   lines disagree, each line seen at a gap gets its own shift (one line gone off alone).
 
 Output per frame: `Association` with the module ids, their image points and world points
 (centres for CNN detections, the 4 corners for the edge method), consumed by the localizer.
@@ -37,7 +38,7 @@ import numpy as np
 from inspector.camera import CameraModel, project_points
 from inspector.plant import Plant
 from inspector.types import Detections, ModuleDetection, Pose
-from inspector.vision.anchors import AnchorParams, Anchors, detect_anchors, gap_seen_across
+from inspector.vision.anchors import AnchorParams, Anchors, _down_vector, detect_anchors, gap_seen_across
 from inspector.vision.structure import Structure, StructureParams, infer_structure
 from inspector.vision.tracking import ModuleTracker, TrackerParams
 
@@ -54,8 +55,19 @@ class AssociationParams:
     max_shift : largest correction (columns) accepted at a gap re-check [-];
     lost_frames : frames without any identified detection before re-initialisation [-];
     repair_residual_gain : a repair needs PnP residual <= this x the current residual [-];
-    init_max_offset_m : a bench end initialises only within this distance along the row of the
-        model end projected with the predicted pose (GNSS + model offset budget) [m]."""
+    init_max_offset_m : a bench end (or a bench gap) initialises only within this distance along
+        the row of the model end (gap) projected with the predicted pose (GNSS + model offset
+        budget) [m];
+    row_check_margin : before initialisation the row group nearest the projected row is refused
+        where the predicted pose is this many times farther from the PnP camera with its ids than
+        with another row's (`Associator._row_ratio`), and a farther group is taken where it is this
+        many times nearer. Measured ratios: 2.2-2.7 (ppa2-thermal seed 9090 frames 64-69, the
+        row behind, two lines), 1.36-1.56 (seed 9090 frames 117-124, the row behind, one line's
+        corners), 1.05 (RGB ppa2 seed 2 frame 0, the inspected row with a 4.8 m range error: the
+        PnP pose alone cannot tell, the image rule can) [-];
+    step_measure : how a hole or gap of a line is counted against the model's column spacing:
+        "pitch" (in the line's own fitted joint pitch, `pitch_steps`) or "width" (the paper's
+        centre distance / mean width of the two boxes; before session 6)."""
 
     direction: int = 1
     col_dir_px: tuple[float, float] = (1.0, 0.0)
@@ -65,6 +77,8 @@ class AssociationParams:
     lost_frames: int = 10
     repair_residual_gain: float = 0.7
     init_max_offset_m: float = 6.0
+    row_check_margin: float = 1.25
+    step_measure: str = "pitch"
 
 
 def _seed_lines_across(s: Structure, gi: int, seeds: dict[int, list[tuple[int, int]]],
@@ -213,6 +227,8 @@ class RowChain:
         self.width_m = float(np.median(widths))
         self._x_list = [float(x) for x in self.x_m]  # plain floats: `best_step` runs per spacing
         self.boundaries = {k for k in range(len(self.bench_of) - 1) if self.bench_of[k] != self.bench_of[k + 1]}
+        steps = [self.step_ratio(k, 1, 1) for k in range(len(self.bench_of) - 1) if k not in self.boundaries]
+        self.pitch_ratio = float(np.median(steps)) if steps else 1.0  # model joint step [module widths]
         self.plant = plant
 
     def __len__(self) -> int:
@@ -250,6 +266,72 @@ class RowChain:
         return best
 
 
+def pitch_steps(t_px: np.ndarray, ratios: np.ndarray, kinds: Sequence[str], model_joint: float,
+                min_joints: int = 3, tol: float = 0.15) -> np.ndarray:
+    """The spacings of one line in the model's units (module widths), counted in the line's own
+    pitch instead of the two boxes' widths.
+
+    The paper's ratio (centre distance / mean width of the two boxes) is exact for a joint but
+    biased for a long hole: a detector's boxes are not as wide as the modules (RGB U-Net on PPA2:
+    a joint measures 0.95 of the model's 1.02 widths), the two boxes' widths are noisy (+-5 %), and
+    in an oblique view the pitch shrinks along the hole. A hole of n missed modules then measures
+    0.89-1.06 x n (p10-p90) and from n ~ 5 on is counted a column short (ppa2 seed 2: the bottom
+    line under the sun reflection, 5-7 missed modules, 30 of 110 such spacings off by > 0.5 pitch).
+    Here the centre-to-centre pitch p(t) is fitted as a line over the along-line coordinate t from
+    the line's joints (least squares, refitted once without joints farther than `tol` from the
+    fit), and a non-joint spacing between joints counts integral dt / p(t) = ln(p(t_b) / p(t_a)) / p'
+    pitches, times `model_joint` (the model's joint step in widths): 3 of those 110 off; beyond the
+    joints the fit extrapolates, up to as far as the joints span. A spacing farther out (or where
+    the fitted pitch is <= 0) keeps its ratio times model_joint / the joints' median ratio (the
+    detector's box scale; 5 of 110 off where used everywhere: the far boxes of an oblique view are
+    narrower than the pitch says). Joints keep their ratio; a line with fewer than `min_joints`
+    joints keeps all.
+
+    Parameters
+    ----------
+    t_px : (N,) along-line coordinates of the members, in flight order [px]
+    ratios : (N - 1,) `Spacing.ratio` of each consecutive pair [-]
+    kinds : (N - 1,) `Spacing.kind` of each pair
+    model_joint : the model's joint step in module widths (`RowChain.pitch_ratio`) [-]
+    """
+    t = np.asarray(t_px, float)
+    r = np.asarray(ratios, float)
+    jo = np.flatnonzero(np.asarray(kinds, dtype=object) == "joint")
+    if len(jo) < min_joints or len(jo) == len(r):
+        return r
+    d = np.diff(t)
+    tm = 0.5 * (t[:-1] + t[1:])
+    use = jo
+    for it in range(3):
+        a = np.stack([np.ones(len(use)), tm[use]], axis=1)
+        (p0, dp), *_ = np.linalg.lstsq(a, d[use], rcond=None)
+        fit = p0 + dp * tm[jo]
+        keep = jo[np.abs(d[jo] - fit) <= tol * np.abs(fit)]
+        if it == 2 or len(keep) < min_joints or np.array_equal(keep, use):
+            break
+        use = keep
+    pa, pb = p0 + dp * t[:-1], p0 + dp * t[1:]
+    ok = (pa > 0) & (pb > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if abs(dp) * float(np.ptp(t)) < 1e-6 * abs(p0):
+            n = d / pa
+        else:
+            n = np.log(pb / pa) / dp
+    out = r.copy()
+    other = np.ones(len(r), bool)
+    other[jo] = False
+    # the fit is trusted up to as far beyond its joints as the joints span: farther, it extrapolates
+    # the slope of a few joints (3 joints, a far side of one module at the image border: 9 pitches
+    # counted 11), and the ratio there keeps the boxes' own scale, calibrated by the joints
+    lo, hi = float(t[use.min()]), float(t[use.max() + 1])
+    beyond = np.maximum(t[1:] - hi, lo - t[:-1])
+    fitted = ok & (beyond <= hi - lo)
+    scale = model_joint / max(float(np.median(r[use])), 1e-6)
+    out[other & fitted] = n[other & fitted] * model_joint
+    out[other & ~fitted] = r[other & ~fitted] * scale
+    return out
+
+
 def _sweep(ratios: np.ndarray, seed_i: int, seed_k: int, chain: RowChain, sgn: int) -> np.ndarray:
     """Chain index of every member of a line from one seed, explaining each spacing by the model."""
     n = len(ratios) + 1
@@ -274,6 +356,8 @@ class Associator:
             raise ValueError(f"direction = {params.direction} must be +1 or -1")
         if params.init not in ("end", "gap", "any", "none"):
             raise ValueError(f"init = {params.init!r} must be 'end', 'gap', 'any' or 'none'")
+        if params.step_measure not in ("pitch", "width"):
+            raise ValueError(f"step_measure = {params.step_measure!r} must be 'pitch' or 'width'")
         if params.kind not in ("auto", "center", "corner"):
             raise ValueError(f"kind = {params.kind!r} must be 'auto', 'center' or 'corner'")
         self.plant, self.cam, self.row, self.p = plant, cam, row, params
@@ -326,19 +410,66 @@ class Associator:
             if max(votes) > 0:
                 return int(np.argmax(votes))
             return None
+        best = self._candidate_groups(s, pose)
+        return best[0][0] if best and best[0][1] else None
+
+    def _candidate_groups(self, s: Structure, pose: Pose | None) -> list[tuple[int, bool]]:
+        """Row groups that may be the inspected row before initialisation, nearest first, each
+        with whether it is the nearest of all groups (the image rule's choice).
+
+        Without a predicted pose: the group nearest the image centre, if it shows all the row's
+        lines. With one: every group showing all lines, by distance (across the lines) from where
+        the pose projects the row; `_row_ratio` then checks them by the PnP pose. The nearest
+        alone is not enough: a height or cross-row error of the model (0.5-2 m, DESIGN.md) plus
+        GNSS, seen at a shallow view angle, moves the projection by more than half the image
+        pitch of the rows (ppa2-thermal seed 9090: ~100 px of a 150 px pitch)."""
+        if not s.rows:
+            return []
         if pose is not None:
             uv, depth = project_points(self.cam, pose, self._nearest_row_point(pose)[None])
             target = uv[0] if depth[0] > 0 else np.array([self.cam.cx, self.cam.cy])
         else:
             target = np.array([self.cam.cx, self.cam.cy])
+
         def dist(gi):
             pts = np.array([s.centers_u_px[m] for li in s.rows[gi] for m in s.lines[li].members])
             nrm = s.lines[s.rows[gi][0]].direction
             nrm = np.array([-nrm[1], nrm[0]])
             return abs((pts.mean(axis=0) - target) @ nrm)
-        # the nearest row group is the inspected row; it must show all its lines to initialise
-        best = min(range(len(s.rows)), key=dist)
-        return best if len(s.rows[best]) == self.chain.n_lines else None
+
+        order = sorted(range(len(s.rows)), key=dist)
+        if pose is None:
+            order = order[:1]
+        return [(gi, i == 0) for i, gi in enumerate(order) if len(s.rows[gi]) == self.chain.n_lines]
+
+    def _row_ratio(self, s: Structure, k_of: dict, pose: Pose) -> float | None:
+        """How far the predicted pose is from the camera if the tentatively associated group is the
+        inspected row, relative to the nearest alternative (another model row's ids): < 1 when the
+        inspected row fits better.
+
+        The rows are near-copies of each other: ids of row r put on the modules of row r' give an
+        equally good PnP fit, with the camera moved by the offset of the two rows. So the frame's
+        PnP pose, moved by each model row's offset from the inspected row, is compared with the
+        predicted (GNSS + model) pose, in the plane across the row axis (the along-row error and
+        the rows' stagger do not tell rows apart). Unlike the image distance of
+        `_candidate_groups`, this sees a range error in the modules' size.
+
+        None when the frame gives no PnP pose (fewer than 6 points or a poor fit) or the plant has
+        one row. The pose is fitted to the module centres of two or more lines; to the corners
+        where one line is associated: one line's centres are collinear and their PnP pose can be
+        a mirror one (ppa2-thermal seed 9090 frame 117: a camera 20 m below the ground). Corners
+        of CNN rectangles are less exact than centres (box erosion), so they are only the fallback."""
+        fp = self._frame_pose(s, k_of, corners=len({l for l, _ in k_of.values()}) < 2)
+        if fp is None or len(self.plant.row_ids()) < 2:
+            return None
+        a0 = self.plant.benches(self.row)[0].left_end_m
+        ax = self.plant.row_axis(self.row)
+        errs = {}
+        for r in self.plant.row_ids():
+            e = fp.position_m + self.plant.benches(r)[0].left_end_m - a0 - pose.position_m
+            errs[r] = float(np.linalg.norm(e - (e @ ax) * ax))
+        other = min(e for r, e in errs.items() if r != self.row)
+        return errs[self.row] / max(other, 1e-6)
 
     def _line_map(self, s: Structure, group: tuple[int, ...], track_of: np.ndarray) -> dict[int, int]:
         """Structure line -> row line (top -> bottom; by identified tracks when lines are missing)."""
@@ -353,9 +484,14 @@ class Associator:
 
     def _assign_line(self, s: Structure, li: int, seeds: list[tuple[int, int]], track_of: np.ndarray,
                      ages: dict[int, int]) -> np.ndarray | None:
-        """Chain index per member of line li from the best-agreeing seed (member index, k)."""
+        """Chain index per member of line li from the best-agreeing seed (member index, k).
+
+        Holes and gaps are measured in the line's own pitch (`pitch_steps`, `step_measure`), so a
+        long hole is counted in the model's columns and not in the detector's box widths."""
         ln = s.lines[li]
         ratios = np.array([sp.ratio for sp in ln.spacings], float)
+        if self.p.step_measure == "pitch" and len(ratios):
+            ratios = pitch_steps(ln.t_px, ratios, [sp.kind for sp in ln.spacings], self.chain.pitch_ratio)
         sgn = self.p.direction
         best, best_score = None, -1.0
         for i, k in seeds:
@@ -417,10 +553,18 @@ class Associator:
                 track_of[tr.detection_index] = tr.track_id
                 ages[tr.track_id] = tr.age
         status = "tracking" if self.initialised else "uninitialised"
-        group_i = self._choose_group(s, track_of, predicted_pose)
+        if self.initialised:
+            group_i = self._choose_group(s, track_of, predicted_pose)
+            candidates = [] if group_i is None else [(group_i, True)]
+        else:
+            candidates = self._candidate_groups(s, predicted_pose)
+            group_i = candidates[0][0] if candidates else None
         k_of: dict[int, tuple[int, int]] = {}  # structure detection index -> (row line, chain k)
         bench_end = False
-        if group_i is not None:
+        for gi, nearest in candidates:
+            # before initialisation each candidate group is tried, nearest first, until one passes
+            # the row check (only the nearest may initialise where the frame gives no PnP pose)
+            group_i, k_of, bench_end = gi, {}, False
             group = s.rows[group_i]
             lmap = self._line_map(s, group, track_of)
             seeds_by_line: dict[int, list[tuple[int, int]]] = {li: [] for li in lmap}
@@ -447,24 +591,43 @@ class Associator:
                 for i, m in enumerate(s.lines[li].members):
                     if self.chain.module_index(lmap[li], int(ks[i])) >= 0:
                         k_of[m] = (lmap[li], int(ks[i]))
+            if not self.initialised and k_of and predicted_pose is not None:
+                # row check: the nearest group (the image rule) is refused where the PnP pose says
+                # by `row_check_margin` that it is another row; a farther group is taken only
+                # where it says so by the same margin that it is this one
+                ratio = self._row_ratio(s, k_of, predicted_pose)
+                m = self.p.row_check_margin
+                refused = (ratio is not None and ratio > m) if nearest else (ratio is None or ratio > 1.0 / m)
+                if refused:
+                    k_of, status = {}, "uninitialised"
+                    continue
             # re-check at gaps
             if k_of:
-                delta = self._gap_check(s, group_i, anchors, k_of)
-                if delta:
+                delta = self._line_shifts(self._gap_check(s, group_i, anchors, k_of))
+                if any(delta.values()):
                     cur = self._residual(s, k_of, 0)
                     new = self._residual(s, k_of, delta)
                     if new <= self.p.repair_residual_gain * cur or not np.isfinite(cur):
-                        k_of = {m: (l, k + delta) for m, (l, k) in k_of.items()
-                                if self.chain.module_index(l, k + delta) >= 0}
-                        self.shift_ids(delta)
+                        k_of = {m: (l, k + delta[l]) for m, (l, k) in k_of.items()
+                                if self.chain.module_index(l, k + delta[l]) >= 0}
+                        self.track_k = {t: (l, k + delta.get(l, 0)) for t, (l, k) in self.track_k.items()}
                         self.n_repairs += 1
                         status = "repaired"
+                fixed = self._split_repair(s, group_i, anchors, k_of)
+                if fixed is not None:
+                    k_of = fixed
+                    self.n_repairs += 1
+                    status = "repaired"
             for e in anchors.ends:
                 if e.row_group != group_i:
                     continue
                 ks = [k_of.get(s.lines[li].members[i], (0, None))[1] for li, i in e.members]
                 if any(k in (0, len(self.chain) - 1) for k in ks if k is not None):
                     bench_end = True
+            if k_of:
+                break
+        else:
+            group_i = candidates[0][0] if candidates else None  # none initialised: the nearest full group
         if k_of:
             self._lost = 0
             if not self.initialised:
@@ -538,6 +701,16 @@ class Associator:
                     # reject when two model gaps are about equally near (ambiguous)
                     if len(d) > 1 and np.sort(d)[1] < 2.0 * d[j]:
                         continue
+                    # and when the nearest is farther along the row than the GNSS + model budget,
+                    # as for a bench end (`_end_consistent`): a missed module inside a bench can
+                    # pass as a gap, and the nearest model gap is then a bench away (ppa2-thermal
+                    # seed 5151 frame 78: 10 m, ids 11 columns off for the rest of the flight)
+                    li0, a0, b0 = g.pairs[0]
+                    along = s.lines[li0].direction
+                    w = float(np.median(s.extents_px[[s.lines[li0].members[a0], s.lines[li0].members[b0]], 0]))
+                    off_cols = abs(float((uv[j] - np.asarray(g.point_px)) @ along)) / max(w, 1e-6)
+                    if off_cols * self.chain.width_m > self.p.init_max_offset_m:
+                        continue
                     mg = model[j]
                     ka = self.chain.k_of[(mg.bench_a, self.plant.bench(self.row, mg.bench_a).n_cols - 1)]
                     kb = ka + 1
@@ -570,9 +743,15 @@ class Associator:
         off_cols = abs(float((det.mean(axis=0) - uv.mean(axis=0)) @ s.lines[e.members[0][0]].direction)) / max(w, 1e-6)
         return off_cols * self.chain.width_m <= self.p.init_max_offset_m
 
-    def _gap_check(self, s: Structure, gi: int, anchors: Anchors, k_of: dict) -> int:
-        """Shift (columns) that moves the confirmed gaps onto model bench boundaries (0 if fine)."""
-        deltas = []
+    def _gap_check(self, s: Structure, gi: int, anchors: Anchors, k_of: dict) -> dict[int, int]:
+        """Shift (columns) that moves the confirmed gaps onto model bench boundaries, per row line
+        seen at a gap ({} or zeros if fine; the most frequent shift of that line's pairs).
+
+        Per line, because one line can go off alone: a false box on the ground of a gap, entering
+        the view before the gap is confirmed, takes the first column of the next bench in its line
+        only (ppa2-thermal seeds 3131 / 4242: the top line one column ahead, the bottom line right);
+        pooling both lines' shifts then tied and no repair passed the residual test."""
+        deltas: dict[int, list[int]] = {}
         for g in anchors.gaps:
             if g.row_group != gi:
                 continue
@@ -580,38 +759,94 @@ class Associator:
                 ma, mb = s.lines[li].members[a], s.lines[li].members[b]
                 if ma not in k_of or mb not in k_of:
                     continue
-                ka, kb = k_of[ma][1], k_of[mb][1]
+                (la, ka), kb = k_of[ma], k_of[mb][1]
                 lo = min(ka, kb)
                 if abs(kb - ka) == 1 and lo in self.chain.boundaries:
-                    deltas.append(0)
+                    deltas.setdefault(la, []).append(0)
                     continue
                 if abs(kb - ka) != 1 or not self.chain.boundaries:
                     continue
                 bnd = min(self.chain.boundaries, key=lambda x: abs(x - lo))
                 d = bnd - lo
                 if abs(d) <= self.p.max_shift:
-                    deltas.append(d)
-        if not deltas:
-            return 0
-        vals, counts = np.unique(deltas, return_counts=True)
-        return int(vals[np.argmax(counts)])
+                    deltas.setdefault(la, []).append(d)
+        out = {}
+        for line, ds in deltas.items():
+            vals, counts = np.unique(ds, return_counts=True)
+            out[line] = int(vals[np.argmax(counts)])
+        return out
 
-    def _residual(self, s: Structure, k_of: dict, delta: int) -> float:
+    def _split_repair(self, s: Structure, gi: int, anchors: Anchors, k_of: dict) -> dict | None:
+        """k_of with one side of one line moved by a column where a confirmed gap's pair of that
+        line is two columns apart with one of them at a bench boundary (None if no such pair, or
+        the PnP residual does not confirm the move by `repair_residual_gain`).
+
+        How it arises: a false box on the ground of a gap, in view before the gap is confirmed,
+        takes the first column of the next bench in its line, so that line's modules beyond it
+        are tracked one column ahead (ppa2-thermal seeds 3131 / 4242). Once the box is dropped
+        (`structure` gap fillers), the line spans the gap by two columns, which the spacing model
+        reads as a gap plus a missed module, and the modules on both sides keep their ids. The
+        confirmed gap says it is a plain gap: either the far side is one column ahead or the
+        near side one behind; the residual picks."""
+        cur = self._residual(s, k_of, 0)
+        if not np.isfinite(cur):
+            return None
+        best, best_res = None, self.p.repair_residual_gain * cur
+        for g in anchors.gaps:
+            if g.row_group != gi:
+                continue
+            for li, a, b in g.pairs:
+                ma, mb = s.lines[li].members[a], s.lines[li].members[b]
+                if ma not in k_of or mb not in k_of or k_of[ma][0] != k_of[mb][0]:
+                    continue
+                line = k_of[ma][0]
+                lo, hi = sorted((k_of[ma][1], k_of[mb][1]))
+                if hi - lo != 2:
+                    continue
+                moves = []
+                if lo in self.chain.boundaries:  # the far side is one column ahead
+                    moves.append(lambda k, hi=hi: k - 1 if k >= hi else k)
+                if lo + 1 in self.chain.boundaries:  # the near side is one column behind
+                    moves.append(lambda k, lo=lo: k + 1 if k <= lo else k)
+                for mv in moves:
+                    cand = {m: (l, mv(k) if l == line else k) for m, (l, k) in k_of.items()}
+                    cand = {m: lk for m, lk in cand.items() if self.chain.module_index(*lk) >= 0}
+                    res = self._residual(s, cand, 0)
+                    if res <= best_res:
+                        best, best_res = cand, res
+        return best
+
+    def _line_shifts(self, shifts: dict[int, int]) -> dict[int, int]:
+        """Shift of every row line from the per-line gap evidence: all lines alike when the lines
+        seen at gaps agree (a lone line's evidence moves the row), else each line its own (0 for
+        the lines not seen at a gap)."""
+        vals = set(shifts.values())
+        if len(vals) == 1:
+            d = vals.pop()
+            return {line: d for line in range(self.chain.n_lines)}
+        return {line: shifts.get(line, 0) for line in range(self.chain.n_lines)}
+
+    def _residual(self, s: Structure, k_of: dict, delta: int | dict[int, int]) -> float:
         img, wld = [], []
         for m, (l, k) in k_of.items():
-            mi = self.chain.module_index(l, k + delta)
+            mi = self.chain.module_index(l, k + (delta if isinstance(delta, int) else delta.get(l, 0)))
             if mi < 0:
                 continue
             img.append(s.detections[m].center_px)
             wld.append(self.plant.centers_m[mi])
         return pnp_residual_px(self.cam, np.array(img, float), np.array(wld, float))
 
-    def _frame_pose(self, s: Structure, k_of: dict) -> Pose | None:
-        """SQPnP pose of this frame from the associated module centres (None if < 6 or poor)."""
+    def _frame_pose(self, s: Structure, k_of: dict, corners: bool = False) -> Pose | None:
+        """SQPnP pose of this frame from the associated module centres, or their 4 corners each
+        (None if < 6 points or poor)."""
         import cv2
 
-        img = np.array([s.detections[m].center_px for m in k_of], float)
-        wld = np.array([self.plant.centers_m[self.chain.module_index(l, k)] for l, k in k_of.values()], float)
+        if corners:
+            img = np.concatenate([np.asarray(s.detections[m].corners_px, float).reshape(4, 2) for m in k_of])
+            wld = np.concatenate([self.plant.corners_m[self.chain.module_index(l, k)] for l, k in k_of.values()])
+        else:
+            img = np.array([s.detections[m].center_px for m in k_of], float)
+            wld = np.array([self.plant.centers_m[self.chain.module_index(l, k)] for l, k in k_of.values()], float)
         if len(img) < 6:
             return None
         w, i = wld.reshape(-1, 1, 3), img.reshape(-1, 1, 2)
@@ -662,18 +897,53 @@ class Associator:
         return out
 
     def _gap_points(self, s: Structure, gi: int | None, anchors: Anchors, k_of: dict) -> list[GapPoint]:
+        """Confirmed gaps of the inspected row labelled by the identified modules either side, at
+        the point the model puts between them.
+
+        A pair of a line labels the gap when its two modules are identified on one row line with
+        exactly one bench boundary of the model between them. The point of each such pair is on
+        the segment between the two facing edges, at the fraction of the model's gap centre
+        between the two modules' facing edges (x along the row): the midpoint for a plain pair,
+        nearer the far module where the modules next to the gap were missed on that line (ppa2
+        seed 2: the bottom line's pair spanned the gap and 3-4 missed modules of the next bench
+        in 13 frames, and the anchor's mean of the two lines put the point 28-44 px off, past
+        the eval's 25 px). Each line's point is moved along the modules' own height vector to the
+        row's mid-height (DESIGN.md: mid-height of the bench), from the row line it was
+        identified on, and the lines' points are averaged.
+        """
+        from inspector.vision.anchors import _facing
+
         out = []
+        half_w = 0.5 * self.chain.width_m
+        mid = 0.5 * (self.chain.n_lines - 1)
         for g in anchors.gaps:
             if gi is None or g.row_group != gi:
                 continue
-            lab = None
+            lab, pts = None, []
             for li, a, b in g.pairs:
                 ma, mb = s.lines[li].members[a], s.lines[li].members[b]
-                if ma in k_of and mb in k_of:
-                    lo = min(k_of[ma][1], k_of[mb][1])
-                    if lo in self.chain.boundaries and abs(k_of[ma][1] - k_of[mb][1]) == 1:
-                        lab = (self.chain.bench_of[lo], self.chain.bench_of[lo + 1])
-                        break
-            if lab is not None:
-                out.append(GapPoint(g.point_px[0], g.point_px[1], self.row, lab[0], lab[1]))
+                if ma not in k_of or mb not in k_of or k_of[ma][0] != k_of[mb][0]:
+                    continue
+                (line, ka), kb = k_of[ma], k_of[mb][1]
+                lo, hi = min(ka, kb), max(ka, kb)
+                bnds = [k for k in self.chain.boundaries if lo <= k < hi]
+                if hi == lo or len(bnds) != 1:
+                    continue
+                bnd = bnds[0]
+                lab = lab or (self.chain.bench_of[bnd], self.chain.bench_of[bnd + 1])
+                along = s.lines[li].direction
+                ca = np.asarray(s.detections[ma].corners_px, float)
+                cb = np.asarray(s.detections[mb].corners_px, float)
+                pa, pb = _facing(ca, along, True).mean(axis=0), _facing(cb, along, False).mean(axis=0)
+                sg = 1.0 if kb > ka else -1.0
+                xa = self.chain.x_m[ka] + sg * half_w
+                xb = self.chain.x_m[kb] - sg * half_w
+                xg = 0.5 * (self.chain.x_m[bnd] + self.chain.x_m[bnd + 1])
+                lam = float(np.clip((xg - xa) / (xb - xa), 0.0, 1.0)) if abs(xb - xa) > 1e-9 else 0.5
+                hv = 0.5 * (_down_vector(ca, along) + _down_vector(cb, along))
+                pts.append(pa + lam * (pb - pa) + (mid - line) * hv)
+            if lab is None:
+                continue
+            u, v = np.mean(pts, axis=0)
+            out.append(GapPoint(float(u), float(v), self.row, lab[0], lab[1]))
         return out

@@ -12,10 +12,16 @@ Pipeline (`infer_structure`), each step a pure function:
    (optionally also from the size expected from the planned distance).
 4. `fit_lines`: sequential RANSAC on the (undistorted) box centres, residual 20 % of the
    representative height, deterministic for a seed; then the parallelism check.
-5. `sequence_line`: order each line along the flight direction; spacings normalised by the
+5. `shape_outliers`: drop a line member whose aspect (side width / height) diverges from
+   that of its neighbours on the line (a module-sized false box on the ground of a bench gap
+   fills the gap but is not shaped like the modules either side; issue 10).
+6. `sequence_line`: order each line along the flight direction; spacings normalised by the
    local box width give the missing detections (holes) and the bench-gap candidates
    (1 + th) d_med < d < 2 (1 - th) d_med.
-6. `group_rows`: lines whose spacing is about one module height belong to the same row.
+7. `group_rows`: lines whose spacing is about one module height belong to the same row.
+8. `gap_fillers`: drop a member whose column partner on the adjacent line of its row falls into
+   a gap candidate of that line while its width diverges from its neighbours' (a false box on
+   the ground of a bench gap that one line shows; issue 10), and sequence its line again.
 
 Everything is in image pixels; centres are undistorted with the camera model before line
 fitting (straight rows are straight only without lens distortion).
@@ -42,6 +48,10 @@ class StructureParams:
     size_tol : accepted relative divergence of along/across extents from the representative [-]
     size_model : "constant" (the paper: one representative size) or "affine" (the expected size
         varies affinely over the image, fitted robustly: perspective in oblique views) [-]
+    shape_tol : accepted relative divergence of a line member's aspect (side width / height)
+        from the median of its up to 2 + 2 line neighbours; None = no check [-]
+    filler_tol : accepted relative divergence of the side width of a member standing over a gap
+        candidate of the adjacent line of its row from its line neighbours'; None = no check [-]
     expected_size_px : optional (along, across) size expected from the planned distance [px]
     expected_size_tol : accepted relative divergence from expected_size_px [-]
     ransac_residual : RANSAC residual threshold as a fraction of the representative height [-]
@@ -59,6 +69,8 @@ class StructureParams:
     size_percentile: float = 75.0
     size_tol: float = 0.4
     size_model: str = "affine"
+    shape_tol: float | None = 0.25
+    filler_tol: float | None = 0.12
     expected_size_px: tuple[float, float] | None = None
     expected_size_tol: float = 0.5
     ransac_residual: float = 0.2
@@ -355,6 +367,85 @@ def _fit_lines_tls(centers_px: np.ndarray, residual_px: float, flight_dir_px: np
     return lines
 
 
+def _neighbour_ratio(x: np.ndarray, k: int = 2) -> np.ndarray:
+    """x[i] / median of its up to k neighbours on each side, minus 1 (nan without neighbours)."""
+    x = np.asarray(x, float)
+    n = len(x)
+    if n < 2:
+        return np.full(n, np.nan)
+    offs = np.r_[np.arange(-k, 0), np.arange(1, k + 1)]
+    j = np.arange(n)[:, None] + offs[None, :]
+    ok = (j >= 0) & (j < n)
+    srt = np.sort(np.where(ok, x[np.clip(j, 0, n - 1)], np.inf), axis=1)  # missing neighbours last
+    c = ok.sum(axis=1)  # >= 1 (n >= 2)
+    r = np.arange(n)
+    ref = 0.5 * (srt[r, (c - 1) // 2] + srt[r, c // 2])  # median of the c neighbours
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ref > 0, x / ref - 1.0, np.nan)
+
+
+def shape_outliers(aspect: np.ndarray, tol: float, k: int = 2) -> np.ndarray:
+    """Boolean mask of the members of one ordered line whose aspect diverges from their neighbours'.
+
+    The size filters compare a box with the whole frame (the representative or a perspective size
+    model), so a false box about one module across passes them. Along one line the modules are
+    copies of each other seen almost alike (perspective changes their aspect slowly), so a
+    member whose aspect differs from the median of its up to k neighbours on each side by more
+    than `tol` (relative) is not one of them: in a thermal view the sunlit ground of a bench
+    gap about one module wide is as bright as the modules, and the detector's box there is
+    wider and lower than the modules either side (issue 10, ppa2-thermal).
+
+    Parameters
+    ----------
+    aspect : (N,) side width / across-line height of the line's members, in flight order [-]
+    tol : accepted relative divergence [-]
+    k : neighbours on each side [-]
+    """
+    a = np.asarray(aspect, float)
+    if len(a) < 3:
+        return np.zeros(len(a), bool)
+    return np.abs(_neighbour_ratio(a, k)) > tol  # nan (no positive reference) compares False
+
+
+def gap_fillers(widths_px: np.ndarray, partner_t_px: np.ndarray, other_t_px: np.ndarray,
+                other_widths_px: np.ndarray, other_kinds: Sequence[str], tol: float) -> np.ndarray:
+    """Boolean mask of the members of one line that fill a bench gap the adjacent line shows.
+
+    The modules of a bench stand in columns, so a bench gap runs through every line. Where
+    one line shows a gap candidate (a "gap" or "wide" spacing) and the adjacent line a member
+    standing in that column, one of the two is wrong: a missed detection on the first line, or
+    a false box on the ground of the gap on the second (in a thermal view the sunlit ground of
+    a gap about one module wide is as bright as the modules; issue 10). The false box is not
+    shaped like a module of its line: it spans the gap. So a member is a filler when its column
+    partner (its centre moved by its own height vector onto the adjacent line) falls between the
+    facing edges of a gap candidate there and its side width diverges from the median of its
+    up to 2 + 2 line neighbours by more than `tol` (relative). A member over a missed detection
+    keeps its module width and stays.
+
+    Parameters
+    ----------
+    widths_px : (N,) side widths of the line's members, in flight order [px]
+    partner_t_px : (N,) along-line coordinate of each member's column partner on the adjacent line [px]
+    other_t_px, other_widths_px : (M,) centres' along-line coordinates and side widths of the
+        adjacent line's members, in flight order [px]
+    other_kinds : (M - 1,) Spacing.kind of the adjacent line
+    tol : accepted relative width divergence [-]
+    """
+    w = np.asarray(widths_px, float)
+    out = np.zeros(len(w), bool)
+    if len(w) < 3:
+        return out
+    ot, ow = np.asarray(other_t_px, float), np.asarray(other_widths_px, float)
+    lo = ot[:-1] + 0.5 * ow[:-1]  # facing edge after member i of the adjacent line
+    hi = ot[1:] - 0.5 * ow[1:]  # ... and before member i + 1
+    in_gap = np.array([k in ("gap", "wide") for k in other_kinds], bool)
+    if not in_gap.any():
+        return out
+    tp = np.asarray(partner_t_px, float)[:, None]
+    over = (in_gap[None] & (lo[None] < tp) & (tp < hi[None])).any(axis=1)
+    return over & (np.abs(_neighbour_ratio(w)) > tol)  # nan compares False
+
+
 def sequence_line(t_px: np.ndarray, width_px: np.ndarray, th: float = 0.1) -> tuple[tuple[int, ...], tuple[Spacing, ...]]:
     """Sequence positions from the spacing of ordered centres along a line.
 
@@ -473,6 +564,52 @@ def vanishing_point_deviation_deg(points_px: np.ndarray, dirs: np.ndarray, weigh
 # --------------------------------------------------------------------------- pipeline
 
 
+def _height_vectors(corners_px: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """(N, 2) bottom-edge midpoint minus top-edge midpoint of quads (N, 4, 2) [px]."""
+    d = np.asarray(direction, float)
+    nrm = np.array([-d[1], d[0]])
+    if nrm[1] < 0:
+        nrm = -nrm
+    c = np.asarray(corners_px, float).reshape(-1, 4, 2)
+    o = np.argsort(c @ nrm, axis=1)
+    top = np.take_along_axis(c, o[:, :2, None], axis=1).mean(axis=1)
+    bot = np.take_along_axis(c, o[:, 2:, None], axis=1).mean(axis=1)
+    return bot - top
+
+
+def _drop_gap_fillers(lines: tuple[Line, ...], rows: Sequence[tuple[int, ...]], corners: np.ndarray,
+                      centres_u: np.ndarray, params: StructureParams) -> tuple[tuple[Line, ...], int]:
+    """`gap_fillers` over the adjacent line pairs of every row; the lines that lost members are
+    sequenced again (a line left with fewer than `min_line_modules` keeps its members)."""
+    drop: dict[int, set[int]] = {}
+    for g in rows:
+        for li, lj in zip(g[:-1], g[1:]):
+            for a, b, sgn in ((li, lj, 1.0), (lj, li, -1.0)):  # a's partners are one height down (up)
+                la, lb = lines[a], lines[b]
+                if len(la) < 3 or not any(sp.kind in ("gap", "wide") for sp in lb.spacings):
+                    continue
+                ma, mb = list(la.members), list(lb.members)
+                partner = centres_u[ma] + sgn * _height_vectors(corners[ma], la.direction)
+                tb = (partner - lb.point_px) @ lb.direction
+                other_t = (centres_u[mb] - lb.point_px) @ lb.direction
+                bad = gap_fillers(side_widths(corners[ma], la.direction), tb, other_t,
+                                  side_widths(corners[mb], lb.direction), [sp.kind for sp in lb.spacings],
+                                  params.filler_tol)
+                drop.setdefault(a, set()).update(int(ma[i]) for i in np.flatnonzero(bad))
+    out, n = list(lines), 0
+    for li, ms in drop.items():
+        ln = lines[li]
+        keep = [k for k, m in enumerate(ln.members) if m not in ms]
+        if not ms or len(keep) < params.min_line_modules:
+            continue
+        members = tuple(ln.members[k] for k in keep)
+        t = ln.t_px[keep]
+        positions, spacings = sequence_line(t, side_widths(corners[list(members)], ln.direction), params.gap_th)
+        out[li] = Line(members, positions, t, ln.point_px, ln.direction, ln.offset_px, spacings)
+        n += len(ln) - len(members)
+    return tuple(out), n
+
+
 def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
                     flight_dir_px: Sequence[float] = (1.0, 0.0),
                     params: StructureParams = StructureParams()) -> Structure:
@@ -541,22 +678,35 @@ def infer_structure(detections: Sequence[ModuleDetection], cam: CameraModel,
     if down[1] < 0:
         down = -down
     built = []
+    n_shape = 0
     for g, (c, d) in zip(groups, tls):
         t = (centres_u[g] - c) @ d
         o = np.argsort(t)
         members = tuple(int(x) for x in np.asarray(g)[o])
         t_sorted = t[o]
+        if params.shape_tol is not None:
+            asp = side_widths(corners[list(members)], d) / np.maximum(ext[list(members), 1], 1e-6)
+            bad = shape_outliers(asp, params.shape_tol)
+            if bad.any() and (~bad).sum() >= params.min_line_modules:
+                n_shape += int(bad.sum())
+                members = tuple(m for m, b in zip(members, bad) if not b)
+                t_sorted = t_sorted[~bad]
         positions, spacings = sequence_line(t_sorted, side_widths(corners[list(members)], d), params.gap_th)
         built.append((float(c @ down), members, positions, t_sorted, c, d, spacings))
+    dropped["shape"] = n_shape
     built.sort(key=lambda b: b[0])
     lines = tuple(Line(m, p, t, c, d, off, sp) for off, m, p, t, c, d, sp in built)
     heights = [float(np.median(ext[list(ln.members), 1])) for ln in lines]
     rows = tuple(group_rows([ln.offset_px for ln in lines], heights, params.row_group_factor))
+    n_fill = 0
+    if params.filler_tol is not None:
+        lines, n_fill = _drop_gap_fillers(lines, rows, corners, centres_u, params)
+    dropped["gap_filler"] = n_fill
     cands = []
     for li, ln in enumerate(lines):
         for s in ln.spacings:
             if s.kind in ("gap", "wide"):
                 cands.append(GapCandidate(li, s.i, s.i + 1, s.ratio_med, s.kind == "wide"))
     used = set(m for ln in lines for m in ln.members)
-    dropped["off_line"] = int(len(dets) - len(used))
+    dropped["off_line"] = int(len(dets) - len(used) - n_shape - n_fill)
     return Structure(dets, centres_u, ext, raw, lines, rows, tuple(cands), rep, fd, dropped)

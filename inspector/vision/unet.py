@@ -69,6 +69,23 @@ def unet_sizes(width_px: int, aspect: tuple[int, int] = (16, 9)) -> dict[str, tu
     return {"input_size": (width_px, -(-ch // 16) * 16), "content_size": (width_px, ch)}
 
 
+def manifest_unet_sizes(width: int | str, model: str, manifest: str | Path | None = None) -> dict[str, tuple[int, int]]:
+    """`unet_sizes` of a manifest entry: its content aspect (e.g. 5:4 for the 640x512 thermal
+    camera's net) at `width`; "auto" keeps the entry's own content width (the "auto" width rule is
+    calibrated on RGB module sizes).
+
+    Raises
+    ------
+    WeightsError
+        for a missing manifest or entry; ConfigError for a bad width (`unet_sizes`).
+    """
+    from inspector.weights import load_manifest
+
+    e = load_manifest(manifest).entry(model)
+    w = e.content_width if width == "auto" else int(width)
+    return unet_sizes(w, aspect=(e.content_width, e.content_height))
+
+
 def net_scale(width_px: int, image_wh: tuple[int, int]) -> float:
     """Resize factor image -> net content at `width_px` (the smaller axis factor when the image
     is not 16:9, e.g. the narrow crop) [net px / image px]."""
