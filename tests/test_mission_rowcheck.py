@@ -401,6 +401,66 @@ def test_confirmation_search_moves_along_the_row_in_the_gnss_frame():
     assert d[:, 0].min() < -0.4 and d[:, 0].max() <= 1.0 + 0.05, (d[:, 0].min(), d[:, 0].max())  # along: the search
 
 
+@pytest.mark.parametrize("hold_max_s", [12.0, 0.0])
+def test_search_stops_where_the_bench_end_came_into_view(hold_max_s):
+    # the bench end counts only within 0.1 m of 0.5 m behind the arrival point: passing it at the search
+    # speed (0.5 m/s) with frames at 4 Hz gives 1-2 frames, fewer than 3; stopped where the first was
+    # taken (the hold), the next frames count and the anchor is confirmed. Without holds (max 0 s) the
+    # same search returns home: the case of the CI run that confirmed 2 frames while passing at 3 fps
+    from dataclasses import replace
+
+    from inspector.mission.controller import MissionController
+    from inspector.mission.inspection import AnchorConfirmation
+    from tests.test_mission_reinspect import _row_check_scene
+
+    plant, cam, pos, r_a, ids, px, wld, _ = _row_check_scene(3, 1, 1, back_m=12.5)
+    w = _CheckWorld(plant, cam, (ids, px, wld), pos, np.zeros(3), np.zeros(3))
+    w.sh.target_model_m = pos.copy()
+    rp = types.SimpleNamespace(row=1, yaw_deg=0.0, gimbal_pitch_deg=-59.0, anchor_view_m=tuple(pos), start_m=tuple(pos),
+                               end_m=tuple(pos + np.array([30.0, 0.0, 0.0])), speed_m_s=3.0)
+    w.controller()
+    w.ctl.p = replace(ControllerParams(), anchor_timeout_s=0.3, anchor_search_m=1.0, anchor_search_s=6.0,
+                      anchor_hold_s=1.0, anchor_hold_max_s=hold_max_s)
+    w.ctl.limiter = w.limiter
+    conf = AnchorConfirmation(3)
+    in_view = []
+
+    async def frames(frame_s=0.25):
+        while True:
+            await asyncio.sleep(frame_s)
+            if w.sh.results is None:
+                continue
+            along_m = float((w.g - pos)[0])
+            seen = abs(along_m + 0.5) <= 0.1
+            in_view.append(seen)
+            if w.sh.results.full():
+                w.sh.results.get_nowait()
+            w.sh.results.put_nowait(types.SimpleNamespace(frame=len(in_view), t_s=w.t, bench_end=seen, plausible=True,
+                                                          cam_vehicle_m=w.g.copy(),
+                                                          estimate=types.SimpleNamespace(status="pnp")))
+
+    async def fly(dt=0.01):
+        while True:
+            await asyncio.sleep(dt)
+            w.step(dt)
+
+    async def go():
+        tasks = [asyncio.ensure_future(fly()), asyncio.ensure_future(frames())]
+        try:
+            return await MissionController._confirm_anchor(w.ctl, rp, pos, conf, "end", "bench end", "row 1")
+        finally:
+            for t in tasks:
+                t.cancel()
+
+    ok = asyncio.run(go())
+    assert sum(in_view) >= 1, in_view  # the search did pass the end
+    if hold_max_s > 0:
+        assert ok is True and conf.confirmed and w.sh.abort is None
+        assert abs(float((w.g - pos)[0]) + 0.5) <= 0.1 + 0.05, w.g - pos  # stopped where the end is in view
+    else:
+        assert ok is False and w.sh.abort == "rtl" and not conf.confirmed
+
+
 def test_row_reach_is_the_row_pitch():
     # three parallel rows, 7.5 m apart: a labelling one row off moves the offset by 7.5 m; an end
     # row has one neighbour, a plant of one row none

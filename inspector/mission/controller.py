@@ -66,6 +66,11 @@ class ControllerParams:
     anchor_timeout_s : time at the anchor view point before the search starts [s]
     anchor_search_m : bounded search: +- this far along the row axis [m]
     anchor_search_s : duration of the search before aborting [s]
+    anchor_hold_s, anchor_hold_max_s : a frame counting for the confirmation during the search
+        stops the vehicle where that frame was taken; the search goes on after anchor_hold_s without
+        another such frame, and holds take at most anchor_hold_max_s in all (the search clock stops
+        meanwhile) [s]. Passing the bench end at the search speed kept it in view ~2 s, 6 frames at
+        3 fps: a CI run (two flights beside it) confirmed 2 of them and returned home
     row_timeout_factor : a row may take this many times its planned duration (+30 s) [-]; the
         planned duration at the row's start speed, which follows the processing rate
     row_stall_s : a row without 0.5 m of progress along it for this long is aborted [s] (the
@@ -110,6 +115,8 @@ class ControllerParams:
     anchor_timeout_s: float = 12.0
     anchor_search_m: float = 4.0
     anchor_search_s: float = 25.0
+    anchor_hold_s: float = 3.0
+    anchor_hold_max_s: float = 12.0
     row_timeout_factor: float = 3.0
     row_stall_s: float = 60.0
     land_timeout_s: float = 180.0
@@ -214,6 +221,36 @@ class RowProgressWatch:
         if now_s - self.t0_s > self.limit_s:
             raise InspectorError(f"{self.what}: not reached within {self.limit_s:.0f} s")
 
+
+
+class _SearchHold:
+    """Where the anchor search stops: the camera position (vehicle frame) of the last frame that
+    counted for the confirmation, held until `hold_s` passed without another one; `max_s` bounds
+    the time of all holds (`total_s`, the search clock stands still meanwhile)."""
+
+    def __init__(self, hold_s: float, max_s: float) -> None:
+        self.hold_s, self.max_s = float(hold_s), float(max_s)
+        self.cam_vehicle_m: np.ndarray | None = None
+        self._since: float | None = None
+        self._last_seen = -math.inf
+        self.total_s = 0.0
+
+    def seen(self, now_s: float, cam_vehicle_m) -> None:
+        if self.total_s >= self.max_s:
+            return
+        if self._since is None:
+            self._since = now_s
+        self._last_seen = now_s
+        self.cam_vehicle_m = np.asarray(cam_vehicle_m, float).copy()
+
+    def holding(self, now_s: float) -> bool:
+        if self._since is None:
+            return False
+        if now_s - self._last_seen <= self.hold_s and self.total_s + (now_s - self._since) < self.max_s:
+            return True
+        self.total_s += now_s - self._since
+        self._since = None
+        return False
 
 class MissionController:
     """Flies a `Plan` with a connected vehicle and a frame source.
@@ -808,15 +845,24 @@ class MissionController:
         search = [anchor_m, anchor_m - axis * self.p.anchor_search_m, anchor_m + axis * self.p.anchor_search_m,
                   anchor_m]
         t0, k = time.monotonic(), 0
+        hold = _SearchHold(self.p.anchor_hold_s, self.p.anchor_hold_max_s)
         self._limiter.max_rate_m_s = 0.5
         while not conf.confirmed:
             if sh.abort is not None:
                 return False
             try:
-                conf.update(await asyncio.wait_for(sh.results.get(), 1.0))
+                r = await asyncio.wait_for(sh.results.get(), 1.0)
+                conf.update(r)
+                if k > 0 and getattr(conf, "last_counted", False) and r.cam_vehicle_m is not None:
+                    hold.seen(time.monotonic(), r.cam_vehicle_m)
             except asyncio.TimeoutError:
                 pass
-            el = time.monotonic() - t0
+            now = time.monotonic()
+            if hold.holding(now):
+                off = self.offset_now() if sh.setpoint_offset_m is None else sh.setpoint_offset_m
+                sh.target_model_m = hold.cam_vehicle_m + off
+                continue
+            el = now - t0 - hold.total_s
             if el > self.p.anchor_timeout_s:
                 if k == 0:
                     self.event(f"{what} not confirmed in {self.p.anchor_timeout_s:g} s: bounded search "

@@ -983,14 +983,19 @@ class AnchorConfirmation:
         self.window = int(window or 2 * frames_needed)
         self._recent: list[bool] = []
         self.n_seen = 0
+        self.last_counted = False  # whether the last frame counted
         # whether a frame's pose agrees with GNSS well enough (default: `plausible`; wider when a
         # row check follows and decides the row, `MissionController._anchor_accept`)
         self._accept = accept or (lambda r: bool(r.plausible))
 
+    def counts(self, r: FrameResult) -> bool:
+        """Whether frame `r` counts for the confirmation: the bench end in view, localized, accepted."""
+        return bool(r.bench_end and r.estimate.status == "pnp" and self._accept(r))
+
     def update(self, r: FrameResult) -> bool:
         self.n_seen += 1
-        ok = bool(r.bench_end and r.estimate.status == "pnp" and self._accept(r))
-        self._recent = (self._recent + [ok])[-self.window:]
+        self.last_counted = self.counts(r)
+        self._recent = (self._recent + [self.last_counted])[-self.window:]
         return self.confirmed
 
     @property

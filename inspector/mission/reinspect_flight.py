@@ -77,14 +77,11 @@ class SegmentAnchorConfirmation(AnchorConfirmation):
         self.anchor_type = anchor_type
         self.anchor_benches = (int(anchor_benches[0]), int(anchor_benches[1]))
 
-    def update(self, r: FrameResult) -> bool:
+    def counts(self, r: FrameResult) -> bool:
         if self.anchor_type == "bench_end":
-            return super().update(r)
-        self.n_seen += 1
+            return super().counts(r)
         seen = any((a, b) == self.anchor_benches for a, b in r.gaps)
-        ok = bool(seen and r.estimate.status == "pnp" and self._accept(r))
-        self._recent = (self._recent + [ok])[-self.window:]
-        return self.confirmed
+        return bool(seen and r.estimate.status == "pnp" and self._accept(r))
 
 
 @dataclass(frozen=True, slots=True)
