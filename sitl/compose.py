@@ -129,6 +129,33 @@ def make_thermal_world(world: World, cfg, rows, defects_per_kind: int = 1):
                                defect_rows=list(rows))
 
 
+def make_sim_camera(world: World, cam, states, cfg, rate_hz: float, tworld=None, rig=None, thermal_cam=None,
+                    primary: str = "rgb") -> SimCamera:
+    """The simulated camera of a mission (`inspector sim` and `inspector fly --camera sim`): the
+    world's TRUE plant from the poses of `states`, rendered as ``[sim.render]`` says; with a thermal
+    world (`tworld`, `rig`, `thermal_cam`) also the radiometric frame of every trigger, or (primary
+    "thermal") only the thermal camera, its 8-bit view in ``[thermal] palette`` as the image."""
+    r = cfg.sim.render
+    thermal = None
+    if tworld is not None:
+        from sitl.render_thermal import ThermalRenderer
+
+        thermal = ThermalRenderer(tworld, thermal_cam, seed=cfg.sim.seed)
+    return SimCamera(world, thermal_cam if primary == "thermal" else cam, states,
+                     SimCameraParams(rate_hz=float(rate_hz), exposure_ev=r.exposure_ev, motion_blur=r.motion_blur,
+                                     noise=r.noise_sigma > 0),
+                     seed=cfg.sim.seed, thermal_renderer=thermal, rig=rig, primary=primary,
+                     palette=cfg.thermal.palette)
+
+
+def sim_thermal_camera(world: World, cfg, rows):
+    """(thermal world, rig, thermal camera) of a simulated ``mission.camera = "both"`` or
+    ``"thermal"`` mission: `make_thermal_world` on `rows`, the H20T rig and 640x512 camera."""
+    from inspector.thermal import h20t_rig, h20t_thermal_640
+
+    return make_thermal_world(world, cfg, rows), h20t_rig(), h20t_thermal_640()
+
+
 class SimSession:
     """The simulator process + truth receiver + camera of one `inspector sim` run.
 
@@ -170,10 +197,7 @@ class SimSession:
         self._log = None
         self.tworld = self.rig = self.thermal_cam = None
         if thermal_rows is not None:
-            from inspector.thermal import h20t_rig, h20t_thermal_640
-
-            self.tworld = make_thermal_world(world, cfg, thermal_rows)
-            self.rig, self.thermal_cam = h20t_rig(), h20t_thermal_640()
+            self.tworld, self.rig, self.thermal_cam = sim_thermal_camera(world, cfg, thermal_rows)
 
     def write_thermal_truth(self, folder: Path) -> None:
         """truth/defects.csv and truth/thermal_conditions.json of the thermal world (no-op without one)."""
@@ -209,18 +233,8 @@ class SimSession:
                 self.stop()
                 raise SimulatorError(f"simulator not ready within {timeout_s:.0f} s (log {self.log_path})")
             time.sleep(0.1)
-        r = self.cfg.sim.render
-        thermal = None
-        if self.tworld is not None:
-            from sitl.render_thermal import ThermalRenderer
-
-            thermal = ThermalRenderer(self.tworld, self.thermal_cam, seed=self.cfg.sim.seed)
-        thermal_primary = self.primary == "thermal"
-        self.camera = SimCamera(self.world, self.thermal_cam if thermal_primary else self.cam, self.states,
-                                SimCameraParams(rate_hz=self.camera_rate_hz, exposure_ev=r.exposure_ev,
-                                                motion_blur=r.motion_blur, noise=r.noise_sigma > 0),
-                                seed=self.cfg.sim.seed, thermal_renderer=thermal, rig=self.rig,
-                                primary=self.primary, palette=self.cfg.thermal.palette)
+        self.camera = make_sim_camera(self.world, self.cam, self.states, self.cfg, self.camera_rate_hz,
+                                      self.tworld, self.rig, self.thermal_cam, self.primary)
         self.camera.start()
 
     def send_fault(self, line: str, timeout_s: float = 2.0) -> str:

@@ -1227,7 +1227,7 @@ class MissionRun:
 def check_thermal_source(mr: MissionRun) -> bool:
     """Whether the run cuts radiometric patches (``mission.camera = "both"`` or ``"thermal"``);
     raises a ConfigError before anything flies when the camera source delivers no thermal frames
-    (e.g. `inspector fly` with a cv2 camera: there is no thermal source for a real vehicle yet).
+    (e.g. a cv2 camera without `inspector fly --thermal`).
 
     With ``"thermal"`` the frames themselves are the thermal camera's (the source's image is the
     8-bit view of its radiometric frame, `sitl.camera.SimCamera` with ``primary="thermal"``):
@@ -1239,8 +1239,8 @@ def check_thermal_source(mr: MissionRun) -> bool:
         return False
     if not getattr(mr.camera, "provides_thermal", False) or mr.thermal_rig is None or mr.thermal_cam is None:
         raise ConfigError(f"mission.camera = {camera!r}: the camera source ({type(mr.camera).__name__}) delivers no "
-                          f"thermal frames (only `inspector sim` simulates the thermal camera yet); fly with "
-                          f"mission.camera = 'rgb' or use inspector sim")
+                          f"thermal frames; give the radiometric stream (inspector fly --thermal URL|DIR, or "
+                          f"--camera sim) or fly with mission.camera = 'rgb'")
     if camera == "thermal" and getattr(mr.camera, "primary", "rgb") != "thermal":
         raise ConfigError("mission.camera = 'thermal': the camera source's frames are RGB; localizing on them "
                           "would be another mission than the one asked for (a thermal-primary source is needed)")
