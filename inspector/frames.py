@@ -112,14 +112,17 @@ class ThreadedSource:
                 got = self._capture()
                 if got is None:
                     break
-                image, truth, t_s = got[:3]
-                if len(got) >= 5:
-                    self._slot.put(Frame(self._index, t_s, image, truth, got[3], float(got[4])))
-                else:
-                    self._slot.put(Frame(self._index, t_s, image, truth))
+                self._slot.put(self._frame_of(got))
                 self._index += 1
         except Exception as e:  # reported to the controller, which decides (camera stall)
             self._error = f"{type(e).__name__}: {e}"
+
+    def _frame_of(self, got: tuple) -> Frame:
+        """The Frame of one `_capture` result."""
+        image, truth, t_s = got[:3]
+        if len(got) >= 5:
+            return Frame(self._index, t_s, image, truth, got[3], float(got[4]))
+        return Frame(self._index, t_s, image, truth)
 
 
 class OpenCvSource(ThreadedSource):
@@ -205,20 +208,12 @@ class RadiometricSource(ThreadedSource):
         self._recent: deque[Frame] = deque(maxlen=keep)
         self._recent_lock = threading.Lock()
 
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                got = self._capture()
-                if got is None:
-                    break
-                dn, _, t_s = got
-                f = Frame(self._index, t_s, dn, None, dn, t_s)
-                with self._recent_lock:
-                    self._recent.append(f)
-                self._slot.put(f)
-                self._index += 1
-        except Exception as e:  # reported to the controller through the paired source
-            self._error = f"{type(e).__name__}: {e}"
+    def _frame_of(self, got: tuple) -> Frame:
+        dn, _, t_s = got
+        f = Frame(self._index, t_s, dn, None, dn, t_s)
+        with self._recent_lock:
+            self._recent.append(f)
+        return f
 
     def nearest(self, t_s: float) -> Frame | None:
         """The kept thermal frame captured nearest to `t_s` (None before the first)."""
@@ -287,91 +282,91 @@ class FolderRadiometricSource(RadiometricSource):
         return radiometric_dn(raw, str(path)), None, time.monotonic()
 
 
-class PairedSource(ThreadedSource):
+class _ChainedSource(ThreadedSource):
+    """A source built on other sources (`inputs`, started and stopped with it) that takes each
+    new frame of its `lead` input (`_next_lead`) and makes its own frame of it."""
+
+    provides_thermal = True
+
+    def __init__(self, name: str, lead, inputs: tuple) -> None:
+        super().__init__(name)
+        self._lead, self._inputs = lead, inputs
+        self._last = -1
+
+    def start(self) -> None:
+        for src in self._inputs:
+            src.start()
+        super().start()
+
+    def stop(self) -> None:
+        super().stop()
+        for src in self._inputs:
+            src.stop()
+
+    def _next_lead(self) -> Frame | None:
+        """The lead's next frame (None: stopped, or the lead failed; its error says why)."""
+        while not self._stop.is_set():
+            f = self._lead.latest(self._last)
+            if f is not None:
+                self._last = f.index
+                return f
+            if self._lead.error:
+                return None
+            time.sleep(0.002)
+        return None
+
+
+class PairedSource(_ChainedSource):
     """RGB frames of `rgb` with the thermal frame of `thermal` captured nearest in time
     (``mission.camera = "both"``): `Frame.thermal_dn`, `Frame.thermal_t_s`. A thermal frame more
     than `max_skew_s` away is not attached (the RGB frame still flows: localization goes on, that
     frame cuts no radiometric patch); the pipeline moves the pose by the telemetry displacement
     between the two capture times."""
 
-    provides_thermal = True
     primary = "rgb"
 
     def __init__(self, rgb, thermal: RadiometricSource, max_skew_s: float = 0.1) -> None:
-        super().__init__("camera-paired")
+        super().__init__("camera-paired", rgb, (rgb, thermal))
         if not max_skew_s > 0:
             raise CameraError(f"paired source: max_skew_s = {max_skew_s!r} must be > 0")
         self.rgb, self.thermal, self.max_skew_s = rgb, thermal, float(max_skew_s)
-        self._last = -1
         self.n_paired = self.n_unpaired = 0
 
     @property
     def error(self) -> str | None:
         return self._error or self.rgb.error or (f"thermal: {self.thermal.error}" if self.thermal.error else None)
 
-    def start(self) -> None:
-        self.rgb.start()
-        self.thermal.start()
-        super().start()
-
-    def stop(self) -> None:
-        super().stop()
-        self.rgb.stop()
-        self.thermal.stop()
-
     def _capture(self):
-        while not self._stop.is_set():
-            f = self.rgb.latest(self._last)
-            if f is None:
-                if self.rgb.error:
-                    return None
-                time.sleep(0.002)
-                continue
-            self._last = f.index
-            th = self.thermal.nearest(f.t_s)
-            if th is None or abs(th.t_s - f.t_s) > self.max_skew_s:
-                self.n_unpaired += 1
-                return f.image, f.truth, f.t_s, None, math.nan
-            self.n_paired += 1
-            return f.image, f.truth, f.t_s, th.thermal_dn, th.t_s
-        return None
+        f = self._next_lead()
+        if f is None:
+            return None
+        th = self.thermal.nearest(f.t_s)
+        if th is None or abs(th.t_s - f.t_s) > self.max_skew_s:
+            self.n_unpaired += 1
+            return f.image, f.truth, f.t_s, None, math.nan
+        self.n_paired += 1
+        return f.image, f.truth, f.t_s, th.thermal_dn, th.t_s
 
 
-class ThermalPrimarySource(ThreadedSource):
+class ThermalPrimarySource(_ChainedSource):
     """The thermal stream as the camera (``mission.camera = "thermal"``): the image is the 8-bit
     view of each radiometric frame (automatic gain, `inspector.thermal.thermal_view`, the view the
     simulated thermal camera gives the detectors), the radiometric frame rides along."""
 
-    provides_thermal = True
     primary = "thermal"
 
     def __init__(self, thermal: RadiometricSource, palette: str = "white_hot") -> None:
-        super().__init__("camera-thermal")
+        super().__init__("camera-thermal", thermal, (thermal,))
         self.thermal, self.palette = thermal, palette
-        self._last = -1
 
     @property
     def error(self) -> str | None:
         return self._error or self.thermal.error
 
-    def start(self) -> None:
-        self.thermal.start()
-        super().start()
-
-    def stop(self) -> None:
-        super().stop()
-        self.thermal.stop()
-
     def _capture(self):
         from inspector.thermal import celsius_from_dn, thermal_view
 
-        while not self._stop.is_set():
-            f = self.thermal.latest(self._last)
-            if f is None:
-                if self.thermal.error:
-                    return None
-                time.sleep(0.002)
-                continue
-            self._last = f.index
-            return thermal_view(celsius_from_dn(f.thermal_dn), None, self.palette), None, f.t_s, f.thermal_dn, f.t_s
-        return None
+        f = self._next_lead()
+        if f is None:
+            return None
+        return thermal_view(celsius_from_dn(f.thermal_dn), None, self.palette), None, f.t_s, f.thermal_dn, f.t_s
