@@ -71,6 +71,17 @@ def test_thermal_patcher_maps_model_corners_onto_the_rendered_modules(thermal_sc
         errs_raw.append(np.abs(patcher.thermal_quad(off, plant.corners_m[i]) - q_true).max())
         errs_fix.append(np.abs(patcher.thermal_quad(off, plant.corners_m[i], tuple(ctr_rgb[0])) - q_true).max())
     assert min(errs_raw) > 10.0 and max(errs_fix) < 1.5, (errs_raw, errs_fix)
+    # 0.7 module widths off: the detection is more than half a module from the projection; the quad
+    # as projected would cover the neighbour, so the frame gives no patch of the module
+    far = Pose(pose_rgb.r_world_from_cam, pose_rgb.position_m + 0.7 * 0.992 * pose_rgb.r_world_from_cam[:, 0])
+    i = truth.visible_idx[len(truth.visible_idx) // 2]
+    ctr_rgb, _ = project_points(rgb, pose_rgb, plant.centers_m[i][None])
+    assert patcher.thermal_quad(far, plant.corners_m[i]) is not None  # in front of the camera
+    assert patcher.thermal_quad(far, plant.corners_m[i], tuple(ctr_rgb[0])) is None
+    m = plant.modules[i]
+    assert not patcher.offer(dn, 6, 0.5, far, plant.ids[i], m.row, plant.corners_m[i], m.width_m, m.height_m,
+                             tuple(ctr_rgb[0]))
+    assert patcher.n_refused == 1 and patcher.n_kept == 0
     # the radiometric patches hold the rendered temperatures of the modules they claim
     for i, mid in zip(truth.visible_idx, truth.visible_ids):
         ctr_rgb, _ = project_points(rgb, pose_rgb, plant.centers_m[i][None])
@@ -247,8 +258,8 @@ def test_thermal_mission_detector_is_the_thermal_net(tmp_path):
 # --------------------------------------------------------------------------- flight
 
 
-def _thermal_mission(folder):
-    toml = short_mission(folder, mission_extra='camera = "both"')
+def _thermal_mission(folder, camera: str = "both", cols: int = 12):
+    toml = short_mission(folder, cols=cols, mission_extra=f'camera = "{camera}"')
     # the bench must fit the thermal image (planner: 17.1 m); 1280 px keeps the RGB GSD under 25 mm/px there
     text = (toml.read_text().replace("standoff_m = 12.0", "standoff_m = 0.0")
             .replace("width = 960", "width = 1280").replace("height = 540", "height = 720"))

@@ -14,8 +14,9 @@ With ``mission.camera = "both"`` (`thermal_summary`): ``thermal_modules_with_pat
 modules with a radiometric patch), ``thermal_coverage`` (that / ``modules_total``),
 ``thermal_patches_csv`` (the per-module statistics table, keyed by ``module_id`` like
 patches.csv), ``thermal_top5`` (the five largest ``delta_max_k``: module_id, max_c, delta_max_k,
-rank), ``thermal_quads_offered`` / ``thermal_quads_outside`` (RGB patches offered to the thermal
-frame / whose quad was not fully inside it). ``success`` stays the RGB criterion.
+rank), ``thermal_quads_offered`` / ``thermal_quads_outside`` / ``thermal_quads_refused`` (RGB patches
+offered to the thermal frame / whose quad was not fully inside it / whose detection lay more than
+half a module from the pose's quad). ``success`` stays the RGB criterion.
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ def thermal_summary(rows: list[dict], inspected_ids, patcher=None) -> dict:
     if patcher is not None:
         out["thermal_quads_offered"] = int(patcher.n_offered)
         out["thermal_quads_outside"] = int(patcher.n_outside)
+        out["thermal_quads_refused"] = int(patcher.n_refused)
     return out
 
 

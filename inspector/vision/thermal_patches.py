@@ -214,7 +214,10 @@ class ThermalPatcher:
     rgb_cam : RGB intrinsics (to map the RGB detection centre into the thermal frame)
     margin_px : the thermal quad must be this far inside the thermal image [px]
     max_shift_frac : a detection-centre correction larger than this fraction of the quad's smaller
-        side is not trusted (the quad stays as projected) [-]
+        side is not trusted: the pose and the detection disagree by more than half a module, and
+        the frame gives no patch of that module (`n_refused`) [-]. The quad as projected would be
+        the wrong place: on PX4 SITL a thermal-only flight's patch of a healthy module, cut 0.6
+        module off at one frame, held 60 % of its hot neighbour and tied it in the ranking
     """
 
     def __init__(self, store: ThermalPatchStore, rig: ThermalRig, thermal_cam: CameraModel, rgb_cam: CameraModel,
@@ -223,11 +226,13 @@ class ThermalPatcher:
         self.margin_px, self.max_shift_frac = float(margin_px), float(max_shift_frac)
         self.n_offered = 0
         self.n_outside = 0
+        self.n_refused = 0
         self.n_kept = 0
 
     def thermal_quad(self, pose_rgb: Pose, corners_m: np.ndarray,
                      detected_center_rgb_px: tuple[float, float] | None = None) -> np.ndarray | None:
-        """(4, 2) distorted thermal pixels of a module (None: behind the thermal camera)."""
+        """(4, 2) distorted thermal pixels of a module (None: behind the thermal camera, or the
+        detection centre more than `max_shift_frac` of the quad's smaller side from it)."""
         c = np.asarray(corners_m, float).reshape(4, 3)
         quad, depth = map_module_to_thermal(c, pose_rgb, self.rig, self.thermal_cam)
         if (depth <= 0).any():
@@ -238,8 +243,9 @@ class ThermalPatcher:
                                           pose_rgb, c.mean(axis=0), n, self.rig, self.thermal_cam)[0]
             shift = ctr - quad.mean(axis=0)
             side = min(np.linalg.norm(quad[1] - quad[0]), np.linalg.norm(quad[3] - quad[0]))
-            if np.isfinite(shift).all() and np.linalg.norm(shift) <= self.max_shift_frac * side:
-                quad = quad + shift
+            if not (np.isfinite(shift).all() and np.linalg.norm(shift) <= self.max_shift_frac * side):
+                return None
+            quad = quad + shift
         return quad
 
     def offer(self, frame_dn: np.ndarray, frame: int, t_s: float, pose_rgb: Pose, module_id: str, row: int,
@@ -263,6 +269,10 @@ class ThermalPatcher:
         """
         self.n_offered += 1
         quad = self.thermal_quad(pose_rgb, corners_m, detected_center_rgb_px)
+        if quad is None and detected_center_rgb_px is not None and \
+                self.thermal_quad(pose_rgb, corners_m) is not None:
+            self.n_refused += 1  # in front of the camera, but the detection is elsewhere
+            return False
         if quad is None or not inside_image(self.thermal_cam, quad, self.margin_px).all():
             self.n_outside += 1
             return False
