@@ -219,6 +219,13 @@ def h20t_rig() -> ThermalRig:
     return ThermalRig.from_angles((0.045, 0.004, 0.0), (0.25, -0.35, 0.15), 0.0)
 
 
+def patch_rig(camera_mode: str, rig: ThermalRig | None) -> ThermalRig | None:
+    """The rig between the mission's camera and the frames the radiometric patches come from:
+    `rig` for ``mission.camera = "both"`` (RGB localizes, thermal patches), the identity for
+    ``"thermal"`` (the frames ARE the thermal camera's)."""
+    return ThermalRig.from_angles((0.0, 0.0, 0.0)) if camera_mode == "thermal" else rig
+
+
 # --------------------------------------------------------------------------- time sync
 
 

@@ -176,13 +176,11 @@ def run(args: argparse.Namespace) -> int:
             p = np.asarray(world.truth.frame.to_enu(st.lon_deg, st.lat_deg, st.alt_m), float).reshape(3)
             return world.offset.apply(p)
 
-    if camera_mode == "thermal":  # the frames ARE the thermal camera's: the patches need no rig
-        from inspector.thermal import ThermalRig
+    from inspector.thermal import patch_rig
 
-        rig = ThermalRig.from_angles((0.0, 0.0, 0.0))
     mr = MissionRun(cfg, plant, plan, cam, detector, method, camera, run_dir, headless=args.headless,
                     truth_probe=truth_probe, record_frames=not args.no_frames, notes=[note] if note else [],
-                    thermal_rig=rig, thermal_cam=thermal_cam)
+                    thermal_rig=patch_rig(camera_mode, rig), thermal_cam=thermal_cam)
     try:
         result, s = asyncio.run(execute(mr, args.connect, "sim" if args.camera == "sim" else "real"))
     except KeyboardInterrupt:

@@ -123,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
 
     from inspector.mission.controller import MissionRun, execute
     from inspector.runfolder import new_run_dir
+    from inspector.thermal import patch_rig
     from sitl.compose import SimSession
 
     cfg, world, model, cam, plan, method, detector, faults, home_true, note, rplan = preflight(args)
@@ -168,11 +169,8 @@ def run(args: argparse.Namespace) -> int:
         mr = MissionRun(cfg, model, plan, cam, detector, method, session.camera, run_dir, headless=args.headless,
                         truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
                         faults=[f.spec for f in faults], notes=[note] if note else [],
-                        thermal_rig=session.rig, thermal_cam=session.thermal_cam, reinspection=rplan)
-        if camera == "thermal":  # the frames ARE the thermal camera's: the patches need no rig
-            from inspector.thermal import ThermalRig
-
-            mr.thermal_rig = ThermalRig.from_angles((0.0, 0.0, 0.0))
+                        thermal_rig=patch_rig(camera, session.rig), thermal_cam=session.thermal_cam,
+                        reinspection=rplan)
         try:
             result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
         except KeyboardInterrupt:
