@@ -233,10 +233,15 @@ class ThermalPatcher:
                      detected_center_rgb_px: tuple[float, float] | None = None) -> np.ndarray | None:
         """(4, 2) distorted thermal pixels of a module (None: behind the thermal camera, or the
         detection centre more than `max_shift_frac` of the quad's smaller side from it)."""
+        return self._quad(pose_rgb, corners_m, detected_center_rgb_px)[0]
+
+    def _quad(self, pose_rgb: Pose, corners_m: np.ndarray,
+              detected_center_rgb_px: tuple[float, float] | None) -> tuple[np.ndarray | None, str]:
+        """`thermal_quad` and why it is None: "" (a quad), "behind" or "refused"."""
         c = np.asarray(corners_m, float).reshape(4, 3)
         quad, depth = map_module_to_thermal(c, pose_rgb, self.rig, self.thermal_cam)
         if (depth <= 0).any():
-            return None
+            return None, "behind"
         if detected_center_rgb_px is not None:
             n = np.cross(c[3] - c[0], c[1] - c[0])
             ctr = map_quad_rgb_to_thermal(np.asarray(detected_center_rgb_px, float).reshape(1, 2), self.rgb_cam,
@@ -244,9 +249,9 @@ class ThermalPatcher:
             shift = ctr - quad.mean(axis=0)
             side = min(np.linalg.norm(quad[1] - quad[0]), np.linalg.norm(quad[3] - quad[0]))
             if not (np.isfinite(shift).all() and np.linalg.norm(shift) <= self.max_shift_frac * side):
-                return None
+                return None, "refused"
             quad = quad + shift
-        return quad
+        return quad, ""
 
     def offer(self, frame_dn: np.ndarray, frame: int, t_s: float, pose_rgb: Pose, module_id: str, row: int,
               corners_m: np.ndarray, width_m: float, height_m: float,
@@ -268,10 +273,9 @@ class ThermalPatcher:
         True when the patch became the module's best
         """
         self.n_offered += 1
-        quad = self.thermal_quad(pose_rgb, corners_m, detected_center_rgb_px)
-        if quad is None and detected_center_rgb_px is not None and \
-                self.thermal_quad(pose_rgb, corners_m) is not None:
-            self.n_refused += 1  # in front of the camera, but the detection is elsewhere
+        quad, why = self._quad(pose_rgb, corners_m, detected_center_rgb_px)
+        if why == "refused":  # in front of the camera, but the detection is elsewhere
+            self.n_refused += 1
             return False
         if quad is None or not inside_image(self.thermal_cam, quad, self.margin_px).all():
             self.n_outside += 1
