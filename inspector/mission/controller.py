@@ -929,7 +929,10 @@ class MissionController:
         self.set_phase("takeoff")
         await v.arm()
         self.event("armed")
-        await v.takeoff(alt, timeout_s=60.0)
+        stopped_m = await v.takeoff(alt, timeout_s=60.0)
+        if stopped_m is not None:
+            self.event(f"take-off climb stopped at {stopped_m:.1f} m (target {alt:.1f} m): the offboard transit "
+                       f"climbs on", logging.WARNING)
         self.event(f"airborne at {v.latest.rel_alt_m:.1f} m")
         # offboard from where we are (a setpoint first: stale setpoint = hold here)
         here = self.cam_vehicle_now()

@@ -40,6 +40,7 @@ except ImportError as _e:  # pragma: no cover - mavsdk is a hard dependency
 
 
 _MAVSDK_LOG = logging.getLogger("mavsdk")
+log = logging.getLogger("inspector.vehicle")
 
 
 def _mavsdk_log_to_python(level, message: str, file: str | None, line: int) -> bool:
@@ -276,22 +277,40 @@ class Vehicle:
     async def set_takeoff_altitude(self, alt_m: float) -> None:
         await self._call("set takeoff altitude", self.action.set_takeoff_altitude(float(alt_m)))
 
-    async def takeoff(self, alt_m: float | None = None, wait: bool = True, timeout_s: float = 60.0) -> None:
-        """Take off (to `alt_m` above home when given) and wait until in the air near that height."""
+    async def takeoff(self, alt_m: float | None = None, wait: bool = True, timeout_s: float = 60.0,
+                      stall_s: float = 4.0, set_tries: int = 3) -> float | None:
+        """Take off (to `alt_m` above home when given) and wait until in the air near that height.
+
+        The take-off height is a parameter round trip that can go unanswered on a loaded link; it is
+        tried `set_tries` times. A vehicle whose climb stops below the target (in the air, >= 1.5 m,
+        vertical speed under 0.15 m/s for `stall_s`: its own default take-off height, 2.5 m on PX4,
+        when the height was not taken) is not an error: the offboard transit climbs on from there.
+        Returns the height where the climb stopped below the target, None when it reached it [m].
+        A CI run of the PX4 SITL thermal flight stood at 3.1 m for 60 s and was aborted."""
         if alt_m is not None:
-            try:
-                await self.set_takeoff_altitude(alt_m)
-            except VehicleCommandError:
-                pass  # vehicles without the parameter use their default
+            for k in range(set_tries):
+                try:
+                    await self.set_takeoff_altitude(alt_m)
+                    break
+                except VehicleCommandError as e:
+                    log.warning("set take-off altitude %.1f m, try %d of %d: %s", alt_m, k + 1, set_tries, e)
         await self._call("takeoff", self.action.takeoff())
         if not wait:
-            return
+            return None
         target = alt_m if alt_m is not None else 2.5
         t0 = time.monotonic()
+        still_since = None
         while time.monotonic() - t0 < timeout_s:
             L = self.latest
             if L.in_air and L.rel_alt_m >= 0.9 * target - 0.3:
-                return
+                return None
+            now = time.monotonic()
+            if L.in_air and L.rel_alt_m >= 1.5 and abs(L.vd_m_s) < 0.15:
+                still_since = now if still_since is None else still_since
+                if now - still_since >= stall_s:
+                    return float(L.rel_alt_m)
+            else:
+                still_since = None
             await asyncio.sleep(0.1)
         raise VehicleCommandError(f"takeoff: {self.latest.rel_alt_m:.1f} m after {timeout_s:.0f} s (target {target:.1f} m)")
 
