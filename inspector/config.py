@@ -464,6 +464,8 @@ class LocalizationSection:
     th_d_m: float = opt(10.0, "discard PnP positions farther than this from the prediction [m]", gt=0.0)
     th_r_factor: float = opt(2.0, "reprojection threshold th_r = factor * median(eps_r) [-]", gt=0.0)
     pnp_refine: bool = opt(False, "refine EPnP with Levenberg-Marquardt")
+    rect_centre_correction: bool = opt(True, "U-Net/YOLO: move each module's rectangle centre to where the module "
+                                             "centre projects (perspective), then solve PnP again")
 
 
 @dataclass(frozen=True, slots=True)

@@ -120,6 +120,37 @@ def test_detections_go_through_the_associator_with_the_predicted_pose():
         loc.process(2, 0.1, None, None)  # time going backwards
 
 
+@pytest.mark.parametrize("method,corrected", [("unet", True), ("yolo", True), ("truth", False), ("edge", False)])
+def test_rect_centres_of_cnn_detections_are_corrected_for_perspective(method, corrected):
+    """A CNN detection's centre is its min-area rectangle's; the localizer moves it to where the module
+    centre projects before the final PnP. Centres of other detectors are taken as they are."""
+    from tests.test_pnp import _rect_centres
+
+    truth, model = scene()
+    cam = h20t_wide_1080p()
+    pose_true = row_view(truth, along_m=10.0, standoff_m=12.0, height_m=6.0)
+    idx = truth.modules_in_frustum(cam, pose_true, margin_px=2.0)
+    idx = idx[truth.rows_of[idx] == 0]
+    rect = _rect_centres(cam, pose_true, truth.corners_m[idx])
+    dets = Detections(tuple(ModuleDetection(np.tile(p, (4, 1)), (p[0], p[1]), (50.0, 90.0), 0.0, 0.99) for p in rect),
+                      {}, method)
+
+    def associator(frame, t_s, detections, image, prior):
+        return Correspondences(tuple(truth.ids[i] for i in idx),
+                               np.array([d.center_px for d in detections.modules]), model.centers_m[idx])
+
+    errs = {}
+    for on in (True, False):
+        loc = Localizer(model, cam, LocalizerParams(rect_centres=on), associator=associator)
+        est = loc.process(0, 0.0, dets, None)
+        errs[on] = float(np.linalg.norm(est.pose_pnp.position_m - to_model(pose_true).position_m))
+    assert errs[False] > 0.04
+    if corrected:
+        assert errs[True] < 0.05 * errs[False]
+    else:
+        assert errs[True] == errs[False]
+
+
 def test_telemetry_row_parsing_and_params_validation():
     tel = TelemetrySample.from_row({"t_s": "1.5", "lat_deg": "50.0", "lon_deg": "14.0", "alt_m": "",
                                     "vn_m_s": "1", "ve_m_s": "0", "vd_m_s": "0", "extra": "x"})

@@ -152,3 +152,45 @@ def test_outlier_rejection_survives_wrong_associations():
     assert np.linalg.norm(robust.pose.position_m - pose_true.position_m) < 0.1
     assert robust.eps_r_px < 1.0 < plain.eps_r_px
     assert robust.n_points == len(px) - 3 and robust.residuals_px.shape == (len(px),)
+
+
+def _rect_centres(cam, pose, corners_m):
+    """What a CNN detector reports for a perfectly segmented module: its min-area-rectangle centre."""
+    import cv2
+
+    quads, _ = project_points(cam, pose, corners_m.reshape(-1, 3))
+    return np.array([cv2.minAreaRect(q.astype(np.float32))[0] for q in quads.reshape(-1, 4, 2)], float)
+
+
+@pytest.mark.parametrize("standoff_m,height_m", [(12.0, 6.0), (12.0, 9.0), (10.0, 8.0)])
+def test_rect_centres_bias_pnp_and_one_correction_removes_it(standoff_m, height_m):
+    from inspector.estimation.pnp import rect_centre_offsets_px
+
+    plant, cam = two_row_plant(), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=8.0, standoff_m=standoff_m, height_m=height_m)
+    idx = visible(plant, cam, pose_true, row=0)
+    corners, centres = plant.corners_m[idx], plant.centers_m[idx]
+    rect = _rect_centres(cam, pose_true, corners)
+    # the offsets at the true pose are exactly what separates the rectangle centres from the centres' images
+    exact, _ = project_points(cam, pose_true, centres)
+    offsets = rect_centre_offsets_px(cam, pose_true, corners)
+    np.testing.assert_allclose(rect - offsets, exact, atol=1e-3)
+    assert np.abs(offsets).max() > 1.5  # oblique view: px-sized, growing towards the near modules
+    first = estimate_pose(rect, centres, cam)
+    err0 = np.linalg.norm(first.pose.position_m - pose_true.position_m)
+    assert err0 > 0.04  # 5-11 cm of range error from exact detections
+    fixed = estimate_pose(rect - rect_centre_offsets_px(cam, first.pose, corners), centres, cam)
+    assert np.linalg.norm(fixed.pose.position_m - pose_true.position_m) < 0.05 * err0
+
+
+def test_rect_centre_offsets_vanish_head_on_and_behind_the_camera():
+    from inspector.camera import look_at
+    from inspector.estimation.pnp import rect_centre_offsets_px
+
+    plant, cam = two_row_plant(), h20t_wide_1080p()
+    i = int(plant.row_modules(0)[5])
+    c, n = plant.centers_m[i], plant.module(plant.ids[i]).normal
+    head_on = look_at(c + 12.0 * n, c)
+    assert np.abs(rect_centre_offsets_px(cam, head_on, plant.corners_m[[i]])).max() < 0.05
+    behind = look_at(c + 12.0 * n, c + 24.0 * n)  # looking away: the module is behind the camera
+    assert not rect_centre_offsets_px(cam, behind, plant.corners_m[[i]]).any()

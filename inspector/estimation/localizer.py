@@ -23,7 +23,7 @@ import numpy as np
 
 from inspector.camera import CameraModel, camera_rotation_from_gimbal
 from inspector.estimation.kalman import BiasEkf, BiasEkfParams, PaperKalman, PaperKalmanParams, PoseFilter
-from inspector.estimation.pnp import PnPResult, estimate_pose
+from inspector.estimation.pnp import PnPResult, estimate_pose, rect_centre_offsets_px
 from inspector.geo import ned_to_enu
 from inspector.types import Detections, Pose
 
@@ -91,6 +91,10 @@ class TelemetrySample:
         return TelemetrySample(*(f(fl.name) for fl in fields(TelemetrySample)))
 
 
+#: detectors whose module centre is the centre of a minimum-area rectangle around the mask
+RECT_CENTRE_METHODS = ("unet", "yolo")
+
+
 @dataclass(frozen=True, slots=True)
 class LocalizerParams:
     """Localizer settings (mirrors config [localization]).
@@ -101,6 +105,11 @@ class LocalizerParams:
     reject_outliers : iterative residual-based outlier rejection in PnP
     outlier_px : smallest residual counted as an outlier [px]
     min_points : fewest correspondences for a PnP attempt
+    rect_centres : correct the module centres of detectors that report minimum-area-rectangle
+        centres (`Detections.method` in `RECT_CENTRE_METHODS`: U-Net, YOLO) for perspective after
+        a first PnP (`rect_centre_offsets_px`) and solve PnP again. Never applied to corner
+        correspondences (the edge method), to exact centres (truth quads: the diagonals'
+        intersection) or to correspondences handed in ready-made.
     ekf : BiasEkf noise parameters (th_d_m above overrides ekf.th_d_m)
     """
 
@@ -113,6 +122,7 @@ class LocalizerParams:
     reject_outliers: bool = True
     outlier_px: float = 8.0
     min_points: int = 4
+    rect_centres: bool = True
     ekf: BiasEkfParams = field(default_factory=BiasEkfParams)
 
     def __post_init__(self) -> None:
@@ -125,7 +135,8 @@ class LocalizerParams:
     def from_config(section) -> "LocalizerParams":
         """From `inspector.config.LocalizationSection` (or anything with the same attributes)."""
         return LocalizerParams(filter=section.filter, sigma=section.sigma, th_r_factor=section.th_r_factor,
-                               th_d_m=section.th_d_m, pnp_refine="lm" if section.pnp_refine else False)
+                               th_d_m=section.th_d_m, pnp_refine="lm" if section.pnp_refine else False,
+                               rect_centres=section.rect_centre_correction)
 
     def make_filter(self) -> PoseFilter:
         if self.filter == "paper":
@@ -224,6 +235,23 @@ class Localizer:
         self.filter.predict(t_s)
         self.filter.update_pnp(t_s, pose, 1.0, None)
 
+    def _pnp(self, image_px: np.ndarray, world_m: np.ndarray) -> PnPResult:
+        p = self.params
+        return estimate_pose(image_px, world_m, self.cam, refine=p.pnp_refine, min_points=p.min_points,
+                             reject_outliers=p.reject_outliers, outlier_px=p.outlier_px,
+                             with_covariance=self._pnp_cov)
+
+    def _centre_corners(self, corr: CorrespondenceSet) -> np.ndarray | None:
+        """(N, 4, 3) model corners of the modules whose centres `corr` holds, None when a point
+        is not a module centre of the plant (e.g. corners, or points of another model)."""
+        try:
+            idx = np.array([self.plant.index(m) for m in corr.module_ids], int)
+        except (KeyError, ValueError):
+            return None
+        if idx.size != len(corr.world_m) or not np.allclose(self.plant.centers_m[idx], corr.world_m, atol=1e-6):
+            return None
+        return self.plant.corners_m[idx]
+
     # ---------------------------------------------------------------- main entry
     def process(self, frame_index: int, t_s: float, observations: Detections | CorrespondenceSet | None,
                 telemetry: TelemetrySample | None = None, image: np.ndarray | None = None) -> PoseEstimate:
@@ -272,9 +300,13 @@ class Localizer:
         if corr is None or len(corr.module_ids) == 0:
             reason = "no correspondences"
         else:
-            res = estimate_pose(corr.image_px, corr.world_m, self.cam, refine=self.params.pnp_refine,
-                                min_points=self.params.min_points, reject_outliers=self.params.reject_outliers,
-                                outlier_px=self.params.outlier_px, with_covariance=self._pnp_cov)
+            res = self._pnp(corr.image_px, corr.world_m)
+            if (res.ok and self.params.rect_centres and getattr(corr, "kind", "center") == "center"
+                    and isinstance(observations, Detections) and observations.method in RECT_CENTRE_METHODS):
+                corners = self._centre_corners(corr)
+                if corners is not None:
+                    res2 = self._pnp(corr.image_px - rect_centre_offsets_px(self.cam, res.pose, corners), corr.world_m)
+                    res = res2 if res2.ok else res
             if res.ok:
                 keep = res.inliers if res.inliers is not None else np.ones(len(corr.module_ids), bool)
                 ids = tuple(m for m, k in zip(corr.module_ids, keep) if k)

@@ -221,6 +221,41 @@ def estimate_pose(image_px: np.ndarray, world_m: np.ndarray, cam: CameraModel, *
                      full_res if full_res is not None else res.residuals_px, res.cov, keep)
 
 
+def rect_centre_offsets_px(cam: CameraModel, pose: Pose, corners_m: np.ndarray) -> np.ndarray:
+    """Offset of a module's minimum-area-rectangle centre from the image of its centre [px].
+
+    A CNN detector reports a module at the centre of the minimum-area rectangle of its mask. Seen
+    obliquely, a module images as a trapezoid whose far side is shorter, and that rectangle's
+    centre lies towards the near side of where the module centre projects (the diagonals'
+    intersection, projectively exact): on the PPA1 replica 0.9 px for the far modules to 5 px for
+    the near ones (12 m, camera pitch ~-35 deg). The gradient reads to PnP as a scale error, i.e.
+    a range error of 0.1-0.15 m. Given a pose close to the truth (a first PnP), this returns what
+    to subtract from the detected centres.
+
+    Parameters
+    ----------
+    cam : camera model (distorted pixels, as the detections)
+    pose : T_world_from_cam to project with
+    corners_m : (N, 4, 3) the modules' corners in the plant frame [m]
+
+    Returns
+    -------
+    (N, 2) min-area-rectangle centre of the projected corners minus the projected module centre
+    (the corners' mean in 3D) [px]; zeros for a module not in front of the camera.
+    """
+    import cv2
+
+    c = np.asarray(corners_m, float).reshape(-1, 4, 3)
+    n = c.shape[0]
+    uv, depth = project_points(cam, pose, np.concatenate([c.reshape(-1, 3), c.mean(axis=1)]))
+    quads, centre = uv[:4 * n].reshape(n, 4, 2), uv[4 * n:]
+    ok = (depth[:4 * n].reshape(n, 4) > 0).all(axis=1) & (depth[4 * n:] > 0)
+    out = np.zeros((n, 2))
+    for i in np.flatnonzero(ok):
+        out[i] = np.asarray(cv2.minAreaRect(quads[i].astype(np.float32))[0], float) - centre[i]
+    return out
+
+
 def _estimate(img: np.ndarray, world: np.ndarray, cam: CameraModel, refine, min_points: int, min_sigma_px: float,
               with_covariance: bool) -> PnPResult:
     import cv2
