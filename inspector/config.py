@@ -466,6 +466,8 @@ class LocalizationSection:
     pnp_refine: bool = opt(False, "refine EPnP with Levenberg-Marquardt")
     rect_centre_correction: bool = opt(True, "U-Net/YOLO: move each module's rectangle centre to where the module "
                                              "centre projects (perspective), then solve PnP again")
+    tilt_prior_deg: float = opt(0.2, "standard deviation of the telemetry camera tilt (gimbal/IMU roll, pitch), "
+                                     "a prior on the PnP rotation; 0 = off [deg]", min=0.0, max=10.0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -151,6 +151,40 @@ def test_rect_centres_of_cnn_detections_are_corrected_for_perspective(method, co
         assert errs[True] == errs[False]
 
 
+@pytest.mark.parametrize("gimbal_err_deg,applied", [(0.0, True), (0.3, True), (5.0, False)])
+def test_telemetry_tilt_is_a_prior_unless_it_disagrees_beyond_the_gate(gimbal_err_deg, applied):
+    """The gimbal's absolute pitch/roll constrain the PnP rotation (tilt_prior_deg); a gimbal report
+    5 deg off the image (beyond tilt_gate_deg = 2) is not used."""
+    from inspector.camera import gimbal_angles_from_rotation
+
+    truth, model = scene()
+    cam = h20t_wide_1080p()
+    pose_true = row_view(truth, along_m=10.0, standoff_m=12.0, height_m=6.0)
+    idx = truth.modules_in_frustum(cam, pose_true, margin_px=2.0)
+    idx = idx[truth.rows_of[idx] == 0]
+    px, _ = project_points(cam, pose_true, truth.centers_m[idx])
+    px = px + np.random.default_rng(3).normal(0.0, 1.5, px.shape)
+    corr = Correspondences(tuple(truth.ids[i] for i in idx), px, model.centers_m[idx])
+    yaw, pitch, roll = gimbal_angles_from_rotation(to_model(pose_true).r_world_from_cam)
+    tel = TelemetrySample(0.0, gimbal_yaw_deg=yaw, gimbal_pitch_deg=pitch + gimbal_err_deg, gimbal_roll_deg=roll)
+    on = Localizer(model, cam, LocalizerParams()).process(0, 0.0, corr, tel)
+    off = Localizer(model, cam, LocalizerParams(tilt_prior_deg=0.0)).process(0, 0.0, corr, tel)
+    target = to_model(pose_true).position_m
+    err_on = np.linalg.norm(on.pose_pnp.position_m - target)
+    err_off = np.linalg.norm(off.pose_pnp.position_m - target)
+    if not applied:
+        assert err_on == err_off
+    elif gimbal_err_deg == 0.0:
+        assert err_on < 0.7 * err_off, (err_on, err_off)
+    else:
+        assert err_on != err_off
+    # without gimbal angles in the telemetry there is nothing to apply
+    bare = Localizer(model, cam, LocalizerParams()).process(0, 0.0, corr, TelemetrySample(0.0))
+    assert np.array_equal(bare.pose_pnp.position_m, off.pose_pnp.position_m)
+    with pytest.raises(ValueError):
+        LocalizerParams(tilt_prior_deg=-0.1)
+
+
 def test_telemetry_row_parsing_and_params_validation():
     tel = TelemetrySample.from_row({"t_s": "1.5", "lat_deg": "50.0", "lon_deg": "14.0", "alt_m": "",
                                     "vn_m_s": "1", "ve_m_s": "0", "vd_m_s": "0", "extra": "x"})

@@ -194,3 +194,38 @@ def test_rect_centre_offsets_vanish_head_on_and_behind_the_camera():
     assert np.abs(rect_centre_offsets_px(cam, head_on, plant.corners_m[[i]])).max() < 0.05
     behind = look_at(c + 12.0 * n, c + 24.0 * n)  # looking away: the module is behind the camera
     assert not rect_centre_offsets_px(cam, behind, plant.corners_m[[i]]).any()
+
+
+def _up_in_camera(pose, tilt_err_deg: float = 0.0):
+    """World up in camera axes as an IMU/gimbal would measure it, tilted by `tilt_err_deg` about the camera x."""
+    up = pose.r_world_from_cam.T @ np.array([0.0, 0.0, 1.0])
+    return so3_exp(np.radians([tilt_err_deg, 0.0, 0.0])) @ up
+
+
+def test_tilt_prior_keeps_an_exact_pose_and_tightens_a_noisy_one():
+    from inspector.estimation.pnp import refine_with_tilt_prior, tilt_error_deg
+
+    plant, cam = two_row_plant(), h20t_wide_1080p()
+    pose_true = row_view(plant, along_m=8.0, standoff_m=12.0, height_m=6.0)
+    idx = visible(plant, cam, pose_true, row=0)
+    world = plant.centers_m[idx]
+    exact, _ = project_points(cam, pose_true, world)
+    ref = refine_with_tilt_prior(cam, estimate_pose(exact, world, cam).pose, exact, world, _up_in_camera(pose_true),
+                                 0.2, 0.5)
+    assert np.linalg.norm(ref.position_m - pose_true.position_m) < 1e-6
+    rng = np.random.default_rng(7)
+    plain_err, prior_err, plain_tilt, prior_tilt = [], [], [], []
+    for _ in range(30):
+        px = exact + rng.normal(0.0, 1.5, exact.shape)
+        res = estimate_pose(px, world, cam)
+        up = _up_in_camera(pose_true, rng.normal(0.0, 0.1))  # the measured tilt: 0.1 deg noise
+        ref = refine_with_tilt_prior(cam, res.pose, px, world, up, 0.2, 1.5)
+        plain_err.append(np.linalg.norm(res.pose.position_m - pose_true.position_m))
+        prior_err.append(np.linalg.norm(ref.position_m - pose_true.position_m))
+        plain_tilt.append(tilt_error_deg(res.pose, _up_in_camera(pose_true)))
+        prior_tilt.append(tilt_error_deg(ref, _up_in_camera(pose_true)))
+    # two lines of centres: the image alone trades pitch for range; the tilt prior removes that
+    assert np.mean(prior_err) < 0.6 * np.mean(plain_err), (np.mean(prior_err), np.mean(plain_err))
+    assert np.mean(prior_tilt) < 0.6 * np.mean(plain_tilt), (np.mean(prior_tilt), np.mean(plain_tilt))
+    with pytest.raises(ValueError):
+        refine_with_tilt_prior(cam, pose_true, exact, world, _up_in_camera(pose_true), 0.0, 1.0)

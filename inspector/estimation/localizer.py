@@ -23,7 +23,8 @@ import numpy as np
 
 from inspector.camera import CameraModel, camera_rotation_from_gimbal
 from inspector.estimation.kalman import BiasEkf, BiasEkfParams, PaperKalman, PaperKalmanParams, PoseFilter
-from inspector.estimation.pnp import PnPResult, estimate_pose, rect_centre_offsets_px
+from inspector.estimation.pnp import (PnPResult, estimate_pose, rect_centre_offsets_px, refine_with_tilt_prior,
+                                      reprojection_residuals_px, tilt_error_deg)
 from inspector.geo import ned_to_enu
 from inspector.types import Detections, Pose
 
@@ -110,6 +111,11 @@ class LocalizerParams:
         a first PnP (`rect_centre_offsets_px`) and solve PnP again. Never applied to corner
         correspondences (the edge method), to exact centres (truth quads: the diagonals'
         intersection) or to correspondences handed in ready-made.
+    tilt_prior_deg : standard deviation of the telemetry's camera tilt (gimbal/IMU roll and pitch)
+        used as a prior on the PnP rotation (`refine_with_tilt_prior`) [deg]; 0 = off. The image
+        points' deviation is the PnP's eps_r (at least 0.5 px).
+    tilt_gate_deg : the prior is not applied when PnP and telemetry disagree on the tilt by more
+        than this (a telemetry fault or a wrong association, not noise) [deg]
     ekf : BiasEkf noise parameters (th_d_m above overrides ekf.th_d_m)
     """
 
@@ -123,11 +129,16 @@ class LocalizerParams:
     outlier_px: float = 8.0
     min_points: int = 4
     rect_centres: bool = True
+    tilt_prior_deg: float = 0.2
+    tilt_gate_deg: float = 2.0
     ekf: BiasEkfParams = field(default_factory=BiasEkfParams)
 
     def __post_init__(self) -> None:
         if self.filter not in ("paper", "ekf", "bias_ekf"):
             raise ValueError(f"localization.filter = {self.filter!r}: expected 'paper' or 'ekf'")
+        if not (self.tilt_prior_deg >= 0 and self.tilt_gate_deg > 0):
+            raise ValueError(f"tilt_prior_deg = {self.tilt_prior_deg} must be >= 0 and tilt_gate_deg = "
+                             f"{self.tilt_gate_deg} > 0")
         if self.min_points < 4:
             raise ValueError(f"min_points = {self.min_points} must be >= 4")
 
@@ -136,7 +147,8 @@ class LocalizerParams:
         """From `inspector.config.LocalizationSection` (or anything with the same attributes)."""
         return LocalizerParams(filter=section.filter, sigma=section.sigma, th_r_factor=section.th_r_factor,
                                th_d_m=section.th_d_m, pnp_refine="lm" if section.pnp_refine else False,
-                               rect_centres=section.rect_centre_correction)
+                               rect_centres=section.rect_centre_correction,
+                               tilt_prior_deg=section.tilt_prior_deg)
 
     def make_filter(self) -> PoseFilter:
         if self.filter == "paper":
@@ -241,6 +253,19 @@ class Localizer:
                              reject_outliers=p.reject_outliers, outlier_px=p.outlier_px,
                              with_covariance=self._pnp_cov)
 
+    def _tilt_refined(self, res: PnPResult, img: np.ndarray, world: np.ndarray, r_tel: np.ndarray) -> PnPResult:
+        """`res` refined with the telemetry tilt as a prior (its inliers only); unchanged when the two
+        disagree by more than `tilt_gate_deg`."""
+        up_cam = r_tel.T @ np.array([0.0, 0.0, 1.0])
+        if tilt_error_deg(res.pose, up_cam) > self.params.tilt_gate_deg:
+            return res
+        keep = res.inliers if res.inliers is not None else np.ones(len(img), bool)
+        pose = refine_with_tilt_prior(self.cam, res.pose, img[keep], world[keep], up_cam,
+                                      self.params.tilt_prior_deg, max(res.eps_r_px, 0.5))
+        resid = reprojection_residuals_px(self.cam, pose, img, world)
+        eps = float(np.sqrt(np.mean(resid[keep] ** 2)))
+        return replace(res, pose=pose, eps_r_px=eps, method=res.method + "+tilt", residuals_px=resid)
+
     def _centre_corners(self, corr: CorrespondenceSet) -> np.ndarray | None:
         """(N, 4, 3) model corners of the modules whose centres `corr` holds, None when a point
         is not a module centre of the plant (e.g. corners, or points of another model)."""
@@ -275,6 +300,7 @@ class Localizer:
             raise ValueError(f"frame {frame_index}: t_s = {t_s} goes back in time (last {self._last_t_s})")
         self._last_t_s = t_s
         gnss_pos = np.full(3, np.nan)
+        rot = None
         # 1. telemetry
         ta = time.perf_counter()
         if telemetry is not None:
@@ -300,13 +326,18 @@ class Localizer:
         if corr is None or len(corr.module_ids) == 0:
             reason = "no correspondences"
         else:
-            res = self._pnp(corr.image_px, corr.world_m)
+            img = np.asarray(corr.image_px, float).reshape(-1, 2)
+            res = self._pnp(img, corr.world_m)
             if (res.ok and self.params.rect_centres and getattr(corr, "kind", "center") == "center"
                     and isinstance(observations, Detections) and observations.method in RECT_CENTRE_METHODS):
                 corners = self._centre_corners(corr)
                 if corners is not None:
-                    res2 = self._pnp(corr.image_px - rect_centre_offsets_px(self.cam, res.pose, corners), corr.world_m)
-                    res = res2 if res2.ok else res
+                    fixed = img - rect_centre_offsets_px(self.cam, res.pose, corners)
+                    res2 = self._pnp(fixed, corr.world_m)
+                    if res2.ok:
+                        res, img = res2, fixed
+            if res.ok and rot is not None and self.params.tilt_prior_deg > 0:
+                res = self._tilt_refined(res, img, np.asarray(corr.world_m, float).reshape(-1, 3), rot)
             if res.ok:
                 keep = res.inliers if res.inliers is not None else np.ones(len(corr.module_ids), bool)
                 ids = tuple(m for m, k in zip(corr.module_ids, keep) if k)

@@ -221,6 +221,72 @@ def estimate_pose(image_px: np.ndarray, world_m: np.ndarray, cam: CameraModel, *
                      full_res if full_res is not None else res.residuals_px, res.cov, keep)
 
 
+def tilt_error_deg(pose: Pose, up_cam: np.ndarray) -> float:
+    """Angle between the world's up direction seen from `pose` and the measured `up_cam` [deg]."""
+    est = pose.r_world_from_cam.T @ np.array([0.0, 0.0, 1.0])
+    u = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
+    return float(np.degrees(np.arccos(np.clip(est @ u, -1.0, 1.0))))
+
+
+def refine_with_tilt_prior(cam: CameraModel, pose: Pose, image_px: np.ndarray, world_m: np.ndarray,
+                           up_cam: np.ndarray, sigma_tilt_deg: float, sigma_px: float,
+                           iterations: int = 6) -> Pose:
+    """MAP refinement of a PnP pose with the camera's measured tilt as a prior.
+
+    The plant model's rigid error is a yaw, an offset and a height (DESIGN.md): its up axis is the
+    true one, so the gravity direction in the camera frame, which the gimbal/IMU attitude measures
+    to a fraction of a degree, constrains two of the three rotation angles. Centres of two module
+    lines constrain exactly those poorly: PnP trades a camera pitch against a position change of
+    the same image (through the lever arm to the row), and a 1 % error in the apparent line
+    spacing becomes 0.1 m of range. Yaw (about up) and the position stay the image's business.
+
+    Minimises  sum_i ||project(X_i) - u_i||^2 / sigma_px^2 + ||up_est x up_cam||^2 / sigma_tilt^2
+    over [rotation perturbation (world frame, rad), camera centre (m)] by Gauss-Newton with a
+    forward-difference Jacobian, starting at `pose`.
+
+    Parameters
+    ----------
+    cam : camera model (distorted pixels)
+    pose : starting T_world_from_cam (the PnP pose)
+    image_px, world_m : (N, 2) / (N, 3) the correspondences used by that pose
+    up_cam : (3,) measured world-up direction in camera axes, R_world_from_cam_meas^T [0, 0, 1]
+    sigma_tilt_deg : standard deviation of the measured tilt [deg], > 0
+    sigma_px : standard deviation of an image point [px], > 0
+    iterations : most Gauss-Newton steps (it stops earlier once a step is below 1e-9 rad / 1e-7 m)
+
+    Returns
+    -------
+    The refined Pose.
+    """
+    if not (sigma_tilt_deg > 0 and sigma_px > 0):
+        raise ValueError(f"sigma_tilt_deg = {sigma_tilt_deg}, sigma_px = {sigma_px} must be > 0")
+    img = np.asarray(image_px, float).reshape(-1, 2)
+    world = np.asarray(world_m, float).reshape(-1, 3)
+    up = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
+    s_tilt = np.radians(sigma_tilt_deg)
+    ez = np.array([0.0, 0.0, 1.0])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        r = so3_exp(x[:3]) @ pose.r_world_from_cam
+        px, _ = project_points(cam, Pose(r, pose.position_m + x[3:]), world)
+        return np.concatenate([((px - img) / sigma_px).ravel(), np.cross(r.T @ ez, up) / s_tilt])
+
+    x = np.zeros(6)
+    h = 1e-6
+    for _ in range(iterations):
+        r0 = residuals(x)
+        jac = np.empty((r0.size, 6))
+        for k in range(6):
+            dx = x.copy()
+            dx[k] += h
+            jac[:, k] = (residuals(dx) - r0) / h
+        step = np.linalg.lstsq(jac, -r0, rcond=None)[0]
+        x = x + step
+        if np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-7:
+            break
+    return Pose(so3_exp(x[:3]) @ pose.r_world_from_cam, pose.position_m + x[3:])
+
+
 def rect_centre_offsets_px(cam: CameraModel, pose: Pose, corners_m: np.ndarray) -> np.ndarray:
     """Offset of a module's minimum-area-rectangle centre from the image of its centre [px].
 
