@@ -230,7 +230,7 @@ def tilt_error_deg(pose: Pose, up_cam: np.ndarray) -> float:
 
 def refine_with_tilt_prior(cam: CameraModel, pose: Pose, image_px: np.ndarray, world_m: np.ndarray,
                            up_cam: np.ndarray, sigma_tilt_deg: float, sigma_px: float,
-                           iterations: int = 6) -> Pose:
+                           iterations: int = 4) -> Pose:
     """MAP refinement of a PnP pose with the camera's measured tilt as a prior.
 
     The plant model's rigid error is a yaw, an offset and a height (DESIGN.md): its up axis is the
@@ -252,7 +252,8 @@ def refine_with_tilt_prior(cam: CameraModel, pose: Pose, image_px: np.ndarray, w
     up_cam : (3,) measured world-up direction in camera axes, R_world_from_cam_meas^T [0, 0, 1]
     sigma_tilt_deg : standard deviation of the measured tilt [deg], > 0
     sigma_px : standard deviation of an image point [px], > 0
-    iterations : most Gauss-Newton steps (it stops earlier once a step is below 1e-9 rad / 1e-7 m)
+    iterations : most Gauss-Newton steps (from a PnP pose two suffice; it stops once a step is
+        below 1e-7 rad and 1e-5 m)
 
     Returns
     -------
@@ -264,25 +265,29 @@ def refine_with_tilt_prior(cam: CameraModel, pose: Pose, image_px: np.ndarray, w
     world = np.asarray(world_m, float).reshape(-1, 3)
     up = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
     s_tilt = np.radians(sigma_tilt_deg)
-    ez = np.array([0.0, 0.0, 1.0])
+
+    n = world.shape[0]
+    h = 1e-6
+    steps = np.vstack([np.zeros(6), h * np.eye(6)])  # the point and its 6 forward differences
 
     def residuals(x: np.ndarray) -> np.ndarray:
-        r = so3_exp(x[:3]) @ pose.r_world_from_cam
-        px, _ = project_points(cam, Pose(r, pose.position_m + x[3:]), world)
-        return np.concatenate([((px - img) / sigma_px).ravel(), np.cross(r.T @ ez, up) / s_tilt])
+        """(7, 2N + 3) residuals at x and at x + h e_k, projected in one batch."""
+        rs = np.stack([so3_exp(x[:3] + d[:3]) @ pose.r_world_from_cam for d in steps])  # (7, 3, 3)
+        cs = pose.position_m + x[3:] + steps[:, 3:]  # (7, 3)
+        pc = np.einsum("kni,kij->knj", world[None] - cs[:, None], rs)  # camera axes
+        z = np.where(np.abs(pc[..., 2]) < 1e-9, 1e-9, pc[..., 2])
+        d = distort_normalized(cam, (pc[..., :2] / z[..., None]).reshape(-1, 2)).reshape(7, n, 2)
+        px = np.stack([cam.fx * d[..., 0] + cam.cx, cam.fy * d[..., 1] + cam.cy], axis=-1)
+        tilt = np.cross(rs[:, 2, :], up) / s_tilt  # R^T e_z is the third row of R
+        return np.concatenate([((px - img) / sigma_px).reshape(7, -1), tilt], axis=1)
 
     x = np.zeros(6)
-    h = 1e-6
     for _ in range(iterations):
-        r0 = residuals(x)
-        jac = np.empty((r0.size, 6))
-        for k in range(6):
-            dx = x.copy()
-            dx[k] += h
-            jac[:, k] = (residuals(dx) - r0) / h
-        step = np.linalg.lstsq(jac, -r0, rcond=None)[0]
+        r = residuals(x)
+        jac = ((r[1:] - r[0]) / h).T
+        step = np.linalg.lstsq(jac, -r[0], rcond=None)[0]
         x = x + step
-        if np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-7:
+        if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-5:
             break
     return Pose(so3_exp(x[:3]) @ pose.r_world_from_cam, pose.position_m + x[3:])
 
