@@ -253,12 +253,8 @@ class Localizer:
                              reject_outliers=p.reject_outliers, outlier_px=p.outlier_px,
                              with_covariance=self._pnp_cov)
 
-    def _tilt_refined(self, res: PnPResult, img: np.ndarray, world: np.ndarray, r_tel: np.ndarray) -> PnPResult:
-        """`res` refined with the telemetry tilt as a prior (its inliers only); unchanged when the two
-        disagree by more than `tilt_gate_deg`."""
-        up_cam = r_tel.T @ np.array([0.0, 0.0, 1.0])
-        if tilt_error_deg(res.pose, up_cam) > self.params.tilt_gate_deg:
-            return res
+    def _tilt_refined(self, res: PnPResult, img: np.ndarray, world: np.ndarray, up_cam: np.ndarray) -> PnPResult:
+        """`res` refined on `img` (its inliers) with the telemetry's up direction as a tilt prior."""
         keep = res.inliers if res.inliers is not None else np.ones(len(img), bool)
         pose = refine_with_tilt_prior(self.cam, res.pose, img[keep], world[keep], up_cam,
                                       self.params.tilt_prior_deg, max(res.eps_r_px, 0.5))
@@ -327,17 +323,22 @@ class Localizer:
             reason = "no correspondences"
         else:
             img = np.asarray(corr.image_px, float).reshape(-1, 2)
-            res = self._pnp(img, corr.world_m)
+            world = np.asarray(corr.world_m, float).reshape(-1, 3)
+            res = self._pnp(img, world)
+            fixed = None
             if (res.ok and self.params.rect_centres and getattr(corr, "kind", "center") == "center"
                     and isinstance(observations, Detections) and observations.method in RECT_CENTRE_METHODS):
                 corners = self._centre_corners(corr)
                 if corners is not None:
                     fixed = img - rect_centre_offsets_px(self.cam, res.pose, corners)
-                    res2 = self._pnp(fixed, corr.world_m)
-                    if res2.ok:
-                        res, img = res2, fixed
-            if res.ok and rot is not None and self.params.tilt_prior_deg > 0:
-                res = self._tilt_refined(res, img, np.asarray(corr.world_m, float).reshape(-1, 3), rot)
+            up_cam = None if rot is None else rot.T @ np.array([0.0, 0.0, 1.0])
+            if (res.ok and up_cam is not None and self.params.tilt_prior_deg > 0
+                    and tilt_error_deg(res.pose, up_cam) <= self.params.tilt_gate_deg):
+                # one Gauss-Newton solve from the first pose takes the corrected centres too
+                res = self._tilt_refined(res, img if fixed is None else fixed, world, up_cam)
+            elif fixed is not None:
+                again = self._pnp(fixed, world)
+                res = again if again.ok else res
             if res.ok:
                 keep = res.inliers if res.inliers is not None else np.ones(len(corr.module_ids), bool)
                 ids = tuple(m for m, k in zip(corr.module_ids, keep) if k)
