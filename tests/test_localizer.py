@@ -178,9 +178,13 @@ def test_telemetry_tilt_is_a_prior_unless_it_disagrees_beyond_the_gate(gimbal_er
         assert err_on < 0.7 * err_off, (err_on, err_off)
     else:
         assert err_on != err_off
-    # without gimbal angles in the telemetry there is nothing to apply
+    # without gimbal angles in the telemetry there is nothing to apply; planned angles of a vehicle
+    # without a gimbal (roll NaN, the controller's fixed-mount fallback) are no measurement either
     bare = Localizer(model, cam, LocalizerParams()).process(0, 0.0, corr, TelemetrySample(0.0))
     assert np.array_equal(bare.pose_pnp.position_m, off.pose_pnp.position_m)
+    planned = TelemetrySample(0.0, gimbal_yaw_deg=yaw, gimbal_pitch_deg=pitch)
+    fixed = Localizer(model, cam, LocalizerParams()).process(0, 0.0, corr, planned)
+    assert np.array_equal(fixed.pose_pnp.position_m, off.pose_pnp.position_m)
     with pytest.raises(ValueError):
         LocalizerParams(tilt_prior_deg=-0.1)
 

@@ -113,7 +113,8 @@ class LocalizerParams:
         intersection) or to correspondences handed in ready-made.
     tilt_prior_deg : standard deviation of the telemetry's camera tilt (gimbal/IMU roll and pitch)
         used as a prior on the PnP rotation (`refine_with_tilt_prior`) [deg]; 0 = off. The image
-        points' deviation is the PnP's eps_r (at least 0.5 px).
+        points' deviation is the PnP's eps_r (at least 0.5 px). Applied only to telemetry with a
+        finite gimbal pitch and roll (a vehicle without a gimbal reports neither).
     tilt_gate_deg : the prior is not applied when PnP and telemetry disagree on the tilt by more
         than this (a telemetry fault or a wrong association, not noise) [deg]
     ekf : BiasEkf noise parameters (th_d_m above overrides ekf.th_d_m)
@@ -331,7 +332,10 @@ class Localizer:
                 corners = self._centre_corners(corr)
                 if corners is not None:
                     fixed = img - rect_centre_offsets_px(self.cam, res.pose, corners)
-            up_cam = None if rot is None else rot.T @ np.array([0.0, 0.0, 1.0])
+            # a tilt measurement needs the gimbal's pitch and roll (a fixed-mount fallback leaves roll NaN)
+            measured = telemetry is not None and bool(np.isfinite([telemetry.gimbal_pitch_deg,
+                                                                   telemetry.gimbal_roll_deg]).all())
+            up_cam = rot.T @ np.array([0.0, 0.0, 1.0]) if (rot is not None and measured) else None
             if (res.ok and up_cam is not None and self.params.tilt_prior_deg > 0
                     and tilt_error_deg(res.pose, up_cam) <= self.params.tilt_gate_deg):
                 # one Gauss-Newton solve from the first pose takes the corrected centres too

@@ -369,7 +369,9 @@ class MissionController:
             return None
         g = (L.gimbal_roll_deg, L.gimbal_pitch_deg, L.gimbal_yaw_deg)
         if self._fixed_mount and not math.isfinite(L.gimbal_pitch_deg):
-            g = (0.0, self.sh.gimbal_pitch_deg, L.yaw_deg)
+            # planned angles, not a measurement: the roll stays NaN (taken as 0 for the attitude), so
+            # the localizer does not use them as a tilt prior
+            g = (math.nan, self.sh.gimbal_pitch_deg, L.yaw_deg)
         return TelemetrySample(L.t_position_s, L.lat_deg, L.lon_deg, L.abs_alt_m, L.vn_m_s, L.ve_m_s, L.vd_m_s,
                                L.roll_deg, L.pitch_deg, L.yaw_deg, *g)
 
