@@ -205,10 +205,12 @@ class ReplayPipeline:
     detect : callable (frame, image) -> Detections, run on the (cropped) image
     options : ReplayOptions (filter, crop)
     sections : dict of the config sections "structure", "tracking", "localization"
+    camera_mount : rotation from the gimbal camera's axes to `cam`'s (a thermal flight folder: its
+        thermal.json rig), None = `cam` is the gimbal's camera
     """
 
     def __init__(self, plant, cam: CameraModel, row: int, direction: int, detect: Callable, options: ReplayOptions,
-                 sections: dict) -> None:
+                 sections: dict, camera_mount: np.ndarray | None = None) -> None:
         from inspector.estimation.localizer import Localizer, LocalizerParams
         from inspector.vision.association import AssociationParams, Associator
         from inspector.vision.structure import StructureParams
@@ -229,7 +231,7 @@ class ReplayPipeline:
                                      structure_params=sp, tracker_params=tp)
         lp = dataclasses.replace(LocalizerParams.from_config(lo), filter=options.filter)
         self._last_assoc = None
-        self.localizer = Localizer(plant, self.cam, lp, associator=self._associate)
+        self.localizer = Localizer(plant, self.cam, lp, associator=self._associate, camera_mount=camera_mount)
 
     def _associate(self, frame, t_s, dets, image, pose):
         self._last_assoc = self.associator.update(frame, t_s, dets, image, pose)
@@ -275,6 +277,26 @@ class ReplayPipeline:
                                          d.logical_rc) for d in dets.modules)
             dets = Detections(mods, dets.timings_ms, dets.method)
         return FrameResult(frame, t_s, dets, mids, tids, gaps, bench_end, est, status, timings)
+
+
+def thermal_camera_mount(flight_dir: Path) -> np.ndarray | None:
+    """The thermal camera's rotation against the gimbal's wide camera from a thermal flight folder's
+    thermal.json (`rig.q_rgb_from_thermal_wxyz`, written by `inspector dataset make *-thermal` and by
+    thermal missions), None when the file or its rig is absent; a malformed rig names the file."""
+    import json
+
+    from inspector.thermal import ThermalRig
+
+    p = Path(flight_dir) / "thermal.json"
+    if not p.exists():
+        return None
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise FlightFolderError(f"{p}: not valid JSON ({e})") from None
+    if not isinstance(d, dict) or "rig" not in d:
+        return None
+    return np.asarray(ThermalRig.from_json_dict(d["rig"], f"{p} rig").r_rgb_from_thermal, float)
 
 
 # --------------------------------------------------------------------------- detector factory
@@ -525,7 +547,8 @@ def replay_flight(flight_dir: str | Path, out_dir: str | Path, options: ReplayOp
     detect, shas = build_detector(options, flight_dir, pipe_cam, secs["detector"], edge_kwargs, unet_short_px,
                                   camera)
     unet_input = shas.pop("unet_input", None)
-    pipe = ReplayPipeline(plant, cam, row, direction, detect, options, secs)
+    pipe = ReplayPipeline(plant, cam, row, direction, detect, options, secs,
+                          thermal_camera_mount(flight_dir) if camera == "thermal" else None)
 
     out = Path(out_dir)
     meta = {"flight": str(flight_dir), "flight_name": flight.name, "detector": options.detector,

@@ -226,6 +226,15 @@ def patch_rig(camera_mode: str, rig: ThermalRig | None) -> ThermalRig | None:
     return ThermalRig.from_angles((0.0, 0.0, 0.0)) if camera_mode == "thermal" else rig
 
 
+def camera_mount(camera_mode: str, rig: ThermalRig | None) -> np.ndarray | None:
+    """Rotation from the gimbal camera's axes to the axes of the camera the mission localizes with
+    (`Localizer(camera_mount=...)`): the rig's `r_rgb_from_thermal` for ``mission.camera =
+    "thermal"`` (the gimbal reports the wide RGB camera's attitude), None (identity) otherwise."""
+    if camera_mode != "thermal" or rig is None:
+        return None
+    return np.asarray(rig.r_rgb_from_thermal, float)
+
+
 # --------------------------------------------------------------------------- time sync
 
 

@@ -189,6 +189,42 @@ def test_telemetry_tilt_is_a_prior_unless_it_disagrees_beyond_the_gate(gimbal_er
         LocalizerParams(tilt_prior_deg=-0.1)
 
 
+def test_camera_mount_turns_the_gimbal_attitude_into_the_cameras():
+    """A camera beside the gimbal's (the H20T thermal camera, boresight ~0.4 deg): its attitude is the
+    gimbal's times the mount. Without the mount the tilt prior pulls the pose towards the gimbal camera's
+    tilt; with it the prior is the camera's own."""
+    from inspector.camera import camera_rotation_from_gimbal, gimbal_angles_from_rotation
+    from inspector.estimation.pnp import tilt_error_deg
+    from inspector.thermal import h20t_rig
+
+    mount = h20t_rig().r_rgb_from_thermal
+    truth, model = scene()
+    cam = h20t_wide_1080p()
+    gimbal_pose = row_view(truth, along_m=10.0, standoff_m=12.0, height_m=6.0)
+    pose_true = Pose(gimbal_pose.r_world_from_cam @ mount, gimbal_pose.position_m)  # the camera that sees
+    idx = truth.modules_in_frustum(cam, pose_true, margin_px=2.0)
+    idx = idx[truth.rows_of[idx] == 0]
+    exact, _ = project_points(cam, pose_true, truth.centers_m[idx])
+    yaw, pitch, roll = gimbal_angles_from_rotation(to_model(gimbal_pose).r_world_from_cam)
+    tel = TelemetrySample(0.0, gimbal_yaw_deg=yaw, gimbal_pitch_deg=pitch, gimbal_roll_deg=roll)
+    mounted = Localizer(model, cam, LocalizerParams(), camera_mount=mount)
+    np.testing.assert_allclose(mounted.telemetry_to_model(tel)[2],
+                               camera_rotation_from_gimbal(yaw, pitch, roll) @ mount, atol=1e-12)
+    target = to_model(pose_true)
+    up_true = target.r_world_from_cam.T @ np.array([0.0, 0.0, 1.0])
+    tilt = {"mount": [], "none": []}
+    rng = np.random.default_rng(5)
+    for _ in range(12):  # 3 px noise: the prior, not the image, decides the tilt
+        corr = Correspondences(tuple(truth.ids[i] for i in idx), exact + rng.normal(0.0, 3.0, exact.shape),
+                               model.centers_m[idx])
+        for name, m in (("mount", mount), ("none", None)):
+            est = Localizer(model, cam, LocalizerParams(), camera_mount=m).process(0, 0.0, corr, tel)
+            tilt[name].append(tilt_error_deg(est.pose_pnp, up_true))
+    # the gimbal camera's tilt is 0.38 deg off this camera's
+    assert np.mean(tilt["mount"]) < 0.5 * np.mean(tilt["none"]), tilt
+    assert np.mean(tilt["none"]) > 0.2, tilt
+
+
 def test_telemetry_row_parsing_and_params_validation():
     tel = TelemetrySample.from_row({"t_s": "1.5", "lat_deg": "50.0", "lon_deg": "14.0", "alt_m": "",
                                     "vn_m_s": "1", "ve_m_s": "0", "vd_m_s": "0", "extra": "x"})

@@ -71,6 +71,28 @@ def test_rig_pose_composition_inverse_and_json(tmp_path):
         ThermalRig(np.diag([1.0, 1.0, 2.0]), np.zeros(3))
 
 
+def test_camera_mount_of_a_thermal_mission_and_a_thermal_flight_folder(tmp_path):
+    """The localizer's camera mount: the rig's rotation for a thermal-only mission and for a thermal
+    flight folder (its thermal.json rig), none otherwise; a broken thermal.json names the file."""
+    import json
+
+    from inspector.errors import FlightFolderError
+    from inspector.replay import thermal_camera_mount
+    from inspector.thermal import camera_mount
+
+    rig = h20t_rig()
+    np.testing.assert_array_equal(camera_mount("thermal", rig), rig.r_rgb_from_thermal)
+    assert camera_mount("both", rig) is None and camera_mount("rgb", None) is None
+    assert thermal_camera_mount(tmp_path) is None  # an RGB flight folder has no thermal.json
+    (tmp_path / "thermal.json").write_text(json.dumps({"dtype": "uint16", "rig": rig.to_json_dict()}))
+    np.testing.assert_allclose(thermal_camera_mount(tmp_path), rig.r_rgb_from_thermal, atol=1e-9)
+    (tmp_path / "thermal.json").write_text(json.dumps({"dtype": "uint16"}))
+    assert thermal_camera_mount(tmp_path) is None
+    (tmp_path / "thermal.json").write_text("{not json")
+    with pytest.raises(FlightFolderError, match="thermal.json"):
+        thermal_camera_mount(tmp_path)
+
+
 def test_interpolate_pose_is_linear_and_slerp():
     a = Pose(np.eye(3), np.zeros(3))
     c, s = math.cos(math.radians(20)), math.sin(math.radians(20))

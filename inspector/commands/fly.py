@@ -176,11 +176,12 @@ def run(args: argparse.Namespace) -> int:
             p = np.asarray(world.truth.frame.to_enu(st.lon_deg, st.lat_deg, st.alt_m), float).reshape(3)
             return world.offset.apply(p)
 
-    from inspector.thermal import patch_rig
+    from inspector.thermal import camera_mount, patch_rig
 
     mr = MissionRun(cfg, plant, plan, cam, detector, method, camera, run_dir, headless=args.headless,
                     truth_probe=truth_probe, record_frames=not args.no_frames, notes=[note] if note else [],
-                    thermal_rig=patch_rig(camera_mode, rig), thermal_cam=thermal_cam)
+                    thermal_rig=patch_rig(camera_mode, rig), thermal_cam=thermal_cam,
+                    camera_mount=camera_mount(camera_mode, rig))
     try:
         result, s = asyncio.run(execute(mr, args.connect, "sim" if args.camera == "sim" else "real"))
     except KeyboardInterrupt:

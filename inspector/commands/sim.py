@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
 
     from inspector.mission.controller import MissionRun, execute
     from inspector.runfolder import new_run_dir
-    from inspector.thermal import patch_rig
+    from inspector.thermal import camera_mount, patch_rig
     from sitl.compose import SimSession
 
     cfg, world, model, cam, plan, method, detector, faults, home_true, note, rplan = preflight(args)
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
                         truth_probe=session.true_camera_model_m, record_frames=not args.no_frames,
                         faults=[f.spec for f in faults], notes=[note] if note else [],
                         thermal_rig=patch_rig(camera, session.rig), thermal_cam=session.thermal_cam,
-                        reinspection=rplan)
+                        camera_mount=camera_mount(camera, session.rig), reinspection=rplan)
         try:
             result, summary = asyncio.run(execute(mr, session.url, "sim", inject))
         except KeyboardInterrupt:

@@ -206,14 +206,18 @@ class Localizer:
     params : LocalizerParams
     associator : callable (frame_index, t_s, detections, image, predicted_pose) ->
         correspondences; needed only when `process` receives `Detections`
+    camera_mount : (3, 3) rotation from the axes of the camera whose attitude the telemetry's gimbal
+        angles give to this camera's axes (R_gimbalcam_from_cam; e.g. the H20T thermal camera beside
+        the gimbal's wide camera, `inspector.thermal.camera_mount`); None = the same camera
     """
 
     def __init__(self, plant, cam: CameraModel, params: LocalizerParams = LocalizerParams(),
-                 associator: Associator | None = None) -> None:
+                 associator: Associator | None = None, camera_mount: np.ndarray | None = None) -> None:
         self.plant = plant
         self.cam = cam
         self.params = params
         self.associator = associator
+        self.camera_mount = None if camera_mount is None else np.asarray(camera_mount, float).reshape(3, 3)
         self.filter: PoseFilter = params.make_filter()
         # the PnP covariance (12 extra projections) feeds only the bias EKF; the paper's filter
         # weighs PnP by eps_r alone
@@ -231,6 +235,8 @@ class Localizer:
         if np.isfinite([tel.gimbal_yaw_deg, tel.gimbal_pitch_deg]).all():
             roll = tel.gimbal_roll_deg if np.isfinite(tel.gimbal_roll_deg) else 0.0
             rot = camera_rotation_from_gimbal(tel.gimbal_yaw_deg, tel.gimbal_pitch_deg, roll)
+            if self.camera_mount is not None:
+                rot = rot @ self.camera_mount
         return pos, vel, rot
 
     def predicted_pose(self, t_s: float) -> Pose | None:

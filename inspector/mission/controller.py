@@ -1226,6 +1226,7 @@ class MissionRun:
     notes: list = field(default_factory=list)  # preflight notes (detector fallback) for events.log/summary
     thermal_rig: object = None  # inspector.thermal.ThermalRig (mission.camera = "both")
     thermal_cam: object = None  # thermal CameraModel (mission.camera = "both")
+    camera_mount: object = None  # (3, 3) gimbal camera -> mission camera (mission.camera = "thermal")
     reinspection: object = None  # inspector.mission.reinspection.ReinspectionPlan: fly it instead of whole rows
 
 
@@ -1311,7 +1312,7 @@ async def execute(mr: MissionRun, url: str, source: str, fault_task=None) -> tup
         mr.thermal_cam.save(Path(mr.run_dir) / "thermal_camera.json")
     run, flight, store = prepare_run_folder(mr, source)
     pipeline = FramePipeline(mr.plant, mr.cam, mr.detector, LocalizerParams.from_config(mr.cfg.localization), store,
-                             run, flight, patch_params=store.params, thermal=thermal)
+                             run, flight, patch_params=store.params, thermal=thermal, camera_mount=mr.camera_mount)
     ctl = MissionController(mr.cfg, mr.plant, mr.plan, pipeline, mr.camera, run, flight, mr.params, mr.headless,
                             mr.truth_probe, mr.on_phase)
     mr.controller = ctl

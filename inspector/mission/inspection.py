@@ -302,12 +302,15 @@ class FramePipeline:
     thermal : `inspector.vision.thermal_patches.ThermalPatcher` (camera = "both"): every module with a
         valid RGB patch in a frame that carries a thermal frame (`Frame.thermal_dn`) also gets its
         radiometric patch offered; None: RGB only
+    camera_mount : rotation from the gimbal camera's axes to `cam`'s (`Localizer(camera_mount=...)`;
+        the thermal camera of a thermal-only mission), None = `cam` is the gimbal's camera
     """
 
     def __init__(self, plant: Plant, cam: CameraModel, detector, localizer_params: LocalizerParams,
                  patch_store: PatchStore | None = None, run=None, flight=None,
-                 patch_params: PatchParams = PatchParams(), thermal=None) -> None:
+                 patch_params: PatchParams = PatchParams(), thermal=None, camera_mount=None) -> None:
         self.plant, self.cam, self.detector = plant, cam, detector
+        self.camera_mount = camera_mount
         self.thermal = thermal
         self.thermal_sync_tol_s = 0.005  # thermal and RGB triggers closer than this share the pose [s]
         self.localizer_params = localizer_params
@@ -412,7 +415,8 @@ class FramePipeline:
             self.last_association = a
             return a
 
-        self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc)
+        self.localizer = Localizer(self.plant, self.cam, self.localizer_params, associator=assoc,
+                                   camera_mount=self.camera_mount)
         self.inspect_ids = {self.plant.ids[i] for i in self.plant.row_modules(rp.row)}
 
     def confirm_anchor(self) -> None:
