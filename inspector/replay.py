@@ -212,6 +212,7 @@ class ReplayPipeline:
     def __init__(self, plant, cam: CameraModel, row: int, direction: int, detect: Callable, options: ReplayOptions,
                  sections: dict, camera_mount: np.ndarray | None = None) -> None:
         from inspector.estimation.localizer import Localizer, LocalizerParams
+        from inspector.vision.anchors import detector_anchor_params
         from inspector.vision.association import AssociationParams, Associator
         from inspector.vision.structure import StructureParams
         from inspector.vision.tracking import TrackerParams
@@ -227,8 +228,11 @@ class ReplayPipeline:
                              ransac_residual=st.ransac_residual_frac, parallel_tol_deg=st.parallel_tol_deg,
                              gap_th=st.gap_th)
         tp = TrackerParams(alpha=tr.alpha, max_missed=tr.max_missed_frames)
+        # the anchors' parameters the mission uses for this detector (the bench-end histogram cue off
+        # for the CNNs): a held-out replica's start was found 10 frames late with the default's cue
         self.associator = Associator(plant, self.cam, row, AssociationParams(direction=direction),
-                                     structure_params=sp, tracker_params=tp)
+                                     structure_params=sp, anchor_params=detector_anchor_params(options.detector),
+                                     tracker_params=tp)
         lp = dataclasses.replace(LocalizerParams.from_config(lo), filter=options.filter)
         self._last_assoc = None
         self.localizer = Localizer(plant, self.cam, lp, associator=self._associate, camera_mount=camera_mount)

@@ -35,28 +35,11 @@ from inspector.estimation.localizer import Localizer, LocalizerParams, PoseEstim
 from inspector.mission.planner import RowPlan, row_geometry
 from inspector.plant import Plant
 from inspector.types import Detections, Pose
-from inspector.vision.anchors import AnchorParams
+from inspector.vision.anchors import detector_anchor_params
 from inspector.vision.association import AssociationParams, Associator
 
 
 
-def mission_anchor_params(detector_name: str) -> AnchorParams:
-    """Anchor parameters of the mission's association for a detector.
-
-    The bench-end test's grey-level histogram cue (the patch beyond an end must not look like a
-    module) guards against an end column the detector missed. With the learned detectors it is
-    no usable cue on the rendered plants: on U-Net PPA1 frames true ends scored 0.23-0.33 against
-    the modules (the next module of an interior one 0.09-0.23, p99), on PPB one line of five
-    0.04 (dark grass), so the default 0.3 rejected every end; their misses are rare (99.9-100 %
-    detection success on fresh ppa1/ppb replicas, weights/MODEL_CARD.md), so only the geometric
-    evidence is kept (nothing detected within 2 pitches beyond, every line ending at the same
-    column, inside the image), with the N-of-2N confirmation and the later gap re-checks. The
-    edge method misses end columns (an off-by-one start on the short mission without the cue):
-    it keeps the anchors' default.
-    """
-    if detector_name.startswith(("unet", "yolo")):
-        return AnchorParams(end_module_dist=0.02)
-    return AnchorParams()
 from inspector.vision.patches import PatchParams, PatchStore, module_patch
 
 
@@ -324,7 +307,7 @@ class FramePipeline:
         self.inspect_ids: set[str] = set()
         self.max_offset_m = float("inf")  # patches only when the pose agrees with GNSS within this [m]
         self.gnss_jump_m = np.zeros(3)  # GNSS position jumps the controller detected (ENU) [m]
-        self.anchor_params = mission_anchor_params(getattr(detector, "name", ""))
+        self.anchor_params = detector_anchor_params(getattr(detector, "name", ""))
         self.reanchor_rejected_n = 4  # this many rejected PnP poses in a row drop the tracks [-]
         self._n_rejected = 0
         # frame gaps longer than reanchor_gap_factor x the typical frame interval (or reanchor_gap_s)

@@ -53,6 +53,25 @@ class AnchorParams:
     align_tol: float = 0.5
 
 
+def detector_anchor_params(detector_name: str) -> AnchorParams:
+    """Anchor parameters of the association for a detector (missions and `inspector replay`).
+
+    The bench-end test's grey-level histogram cue (the patch beyond an end must not look like a
+    module) guards against an end column the detector missed. With the learned detectors it is
+    no usable cue on the rendered plants: on U-Net PPA1 frames true ends scored 0.23-0.33 against
+    the modules (the next module of an interior one 0.09-0.23, p99), on PPB one line of five
+    0.04 (dark grass), so the default 0.3 rejected every end; their misses are rare (99.9-100 %
+    detection success on fresh ppa1/ppb replicas, weights/MODEL_CARD.md), so only the geometric
+    evidence is kept (nothing detected within 2 pitches beyond, every line ending at the same
+    column, inside the image), with the N-of-2N confirmation and the later gap re-checks. The
+    edge method misses end columns (an off-by-one start on the short mission without the cue):
+    it keeps the anchors' default.
+    """
+    if detector_name.startswith(("unet", "yolo")):
+        return AnchorParams(end_module_dist=0.02)
+    return AnchorParams()
+
+
 @dataclass(frozen=True, slots=True)
 class GapAnchor:
     """A confirmed bench gap of one row group.
