@@ -108,7 +108,9 @@ class LocalizerParams:
     min_points : fewest correspondences for a PnP attempt
     rect_centres : correct the module centres of detectors that report minimum-area-rectangle
         centres (`Detections.method` in `RECT_CENTRE_METHODS`: U-Net, YOLO) for perspective after
-        a first PnP (`rect_centre_offsets_px`) and solve PnP again. Never applied to corner
+        a first PnP (`rect_centre_offsets_px`) and solve again (in the tilt-prior refinement where
+        that applies, else a second PnP). The PnP covariance (bias EKF) stays the first solve's,
+        without the prior: the larger of the two. Never applied to corner
         correspondences (the edge method), to exact centres (truth quads: the diagonals'
         intersection) or to correspondences handed in ready-made.
     tilt_prior_deg : standard deviation of the telemetry's camera tilt (gimbal/IMU roll and pitch)
