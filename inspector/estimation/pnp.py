@@ -124,6 +124,18 @@ def reprojection_residuals_px(cam: CameraModel, pose: Pose, image_px: np.ndarray
     return np.linalg.norm(px - image_px, axis=1)
 
 
+def project_poses_px(cam: CameraModel, r_world_from_cam: np.ndarray, position_m: np.ndarray,
+                     pts_world_m: np.ndarray) -> np.ndarray:
+    """The same world points (N, 3) seen from K poses ((K, 3, 3) rotations, (K, 3) centres) in one
+    batch -> (K, N, 2) distorted pixels (`project_points` for each pose; numerical Jacobians)."""
+    pc = np.matmul(pts_world_m[None] - position_m[:, None], r_world_from_cam)  # (K, N, 3) camera axes
+    z = pc[..., 2]
+    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    k, n = pc.shape[:2]
+    d = distort_normalized(cam, (pc[..., :2] / zs[..., None]).reshape(-1, 2)).reshape(k, n, 2)
+    return np.stack([cam.fx * d[..., 0] + cam.cx, cam.fy * d[..., 1] + cam.cy], axis=2)
+
+
 def pose_covariance(cam: CameraModel, pose: Pose, world_m: np.ndarray, sigma_px: float) -> np.ndarray | None:
     """First-order covariance (6, 6) of [world rotation perturbation (rad), centre (m)].
 
@@ -143,12 +155,7 @@ def pose_covariance(cam: CameraModel, pose: Pose, world_m: np.ndarray, sigma_px:
         for sgn in (1.0, -1.0):
             rs.append(so3_exp(sgn * d[:3]) @ pose.r_world_from_cam)
             cs.append(pose.position_m + sgn * d[3:])
-    r_b, c_b = np.array(rs), np.array(cs)  # (12, 3, 3), (12, 3)
-    pc = np.matmul(pts[None] - c_b[:, None], r_b)  # (12, N, 3) camera coordinates
-    z = pc[..., 2]
-    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    dist = distort_normalized(cam, (pc[..., :2] / zs[..., None]).reshape(-1, 2)).reshape(12, n, 2)
-    px = np.stack([cam.fx * dist[..., 0] + cam.cx, cam.fy * dist[..., 1] + cam.cy], axis=2).reshape(12, 2 * n)
+    px = project_poses_px(cam, np.array(rs), np.array(cs), pts).reshape(12, 2 * n)
     jac = ((px[0::2] - px[1::2]) / (2 * np.array(hs))[:, None]).T  # (2N, 6)
     jtj = jac.T @ jac
     if np.linalg.cond(jtj) > 1e14:
@@ -266,7 +273,6 @@ def refine_with_tilt_prior(cam: CameraModel, pose: Pose, image_px: np.ndarray, w
     up = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
     s_tilt = np.radians(sigma_tilt_deg)
 
-    n = world.shape[0]
     h = 1e-6
     steps = np.vstack([np.zeros(6), h * np.eye(6)])  # the point and its 6 forward differences
 
@@ -274,10 +280,7 @@ def refine_with_tilt_prior(cam: CameraModel, pose: Pose, image_px: np.ndarray, w
         """(7, 2N + 3) residuals at x and at x + h e_k, projected in one batch."""
         rs = np.stack([so3_exp(x[:3] + d[:3]) @ pose.r_world_from_cam for d in steps])  # (7, 3, 3)
         cs = pose.position_m + x[3:] + steps[:, 3:]  # (7, 3)
-        pc = np.einsum("kni,kij->knj", world[None] - cs[:, None], rs)  # camera axes
-        z = np.where(np.abs(pc[..., 2]) < 1e-9, 1e-9, pc[..., 2])
-        d = distort_normalized(cam, (pc[..., :2] / z[..., None]).reshape(-1, 2)).reshape(7, n, 2)
-        px = np.stack([cam.fx * d[..., 0] + cam.cx, cam.fy * d[..., 1] + cam.cy], axis=-1)
+        px = project_poses_px(cam, rs, cs, world)
         tilt = np.cross(rs[:, 2, :], up) / s_tilt  # R^T e_z is the third row of R
         return np.concatenate([((px - img) / sigma_px).reshape(7, -1), tilt], axis=1)
 
