@@ -222,7 +222,6 @@ class RowProgressWatch:
             raise InspectorError(f"{self.what}: not reached within {self.limit_s:.0f} s")
 
 
-
 class _SearchHold:
     """Where the anchor search stops: the camera position (vehicle frame) of the last frame that
     counted for the confirmation, held until `hold_s` passed without another one; `max_s` bounds
@@ -251,6 +250,7 @@ class _SearchHold:
         self.total_s += now_s - self._since
         self._since = None
         return False
+
 
 class MissionController:
     """Flies a `Plan` with a connected vehicle and a frame source.

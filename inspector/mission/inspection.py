@@ -37,9 +37,6 @@ from inspector.plant import Plant
 from inspector.types import Detections, Pose
 from inspector.vision.anchors import detector_anchor_params
 from inspector.vision.association import AssociationParams, Associator
-
-
-
 from inspector.vision.patches import PatchParams, PatchStore, module_patch
 
 
